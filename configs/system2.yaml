@@ -1,0 +1,52 @@
+# System II of the paper: Dobot CR5 + Intel RealSense D455, eye-to-hand.
+# Device models resolve to configs/robots/, configs/cameras/, configs/grippers/.
+# `driver:` picks the HAL driver; `cell run --sim` swaps every driver for the twin of the
+# same model. All poses are in the robot base frame; metres and radians.
+name: "System II: Dobot CR5 + RealSense D455"
+robot:
+  model: dobot_cr5
+  driver: dobot
+  options: {host: 192.168.5.1}
+camera:
+  model: realsense_d455
+  driver: realsense
+  options: {serial: ""}
+  # Hand-eye calibration (paper eq. 3): p_base = R @ p_cam + T.
+  T_base_cam:
+    R: [[0.0, -0.906308, -0.422618], [-1.0, 0.0, 0.0], [0.0, 0.422618, -0.906308]]
+    T: [0.813, 0.0, 0.725]  # in front of the table, looking back and down at 25 deg
+gripper:
+  model: robotiq_2f85
+  driver: robotiq_modbus
+  options: {port: /dev/ttyUSB0, unit: 1}
+workspace:  # every TCP target must stay inside this box (base frame)
+  min: [0.15, -0.60, -0.01]
+  max: [0.75, 0.40, 0.55]
+place:  # TCP position where a grasped object is released, and the bin it drops into
+  xyz: [0.25, -0.42, 0.18]
+  yaw_rad: 0.0
+  bin_min: [0.12, -0.55, -0.05]
+  bin_max: [0.38, -0.29, 0.30]
+perception:
+  method: baseline
+  voxel_size_m: 0.005
+  n_theta: 60
+  alpha: 0.3
+  c_theta: 0.5
+  d_theta: 2
+  height_ref_m: 0.03
+  cluster_radius_m: 0.01
+  plane_distance_m: 0.004
+motion:
+  approach_height_m: 0.10  # pre-grasp height above the object top
+  lift_height_m: 0.15
+  linear_speed_m_s: 0.25
+cell:
+  max_attempts_per_spot: 2
+  spot_radius_m: 0.02
+  max_cycles: 40
+  move_timeout_s: 30.0
+sim:
+  speed_factor: 25.0
+  scenario: 1
+  seed: 0

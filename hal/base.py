@@ -1,0 +1,187 @@
+"""Typed device interfaces: one ABC per device kind, one lifecycle contract for all.
+
+Frames and units: `T_a_b` is the pose of frame b in frame a (`p_a = T_a_b @ p_b`);
+metres, radians and seconds everywhere here. Vendor units live only inside drivers.
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hal.errors import NotConnected, SafetyViolation
+from motion.safety import SafetyLimits
+from motion.types import JointTrajectory
+
+
+class Device(abc.ABC):
+    """Lifecycle shared by every device: connect/close, `is_connected`, context manager."""
+
+    def __init__(self) -> None:
+        self._connected = False
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    def connect(self, timeout_s: float = 5.0) -> None:
+        self._connect(timeout_s)
+        self._connected = True
+
+    def close(self) -> None:
+        if self._connected:
+            self._close()
+        self._connected = False
+
+    def _require_connected(self) -> None:
+        if not self._connected:
+            raise NotConnected(f"{type(self).__name__} is not connected; call connect() first")
+
+    @abc.abstractmethod
+    def _connect(self, timeout_s: float) -> None: ...
+
+    @abc.abstractmethod
+    def _close(self) -> None: ...
+
+    def __enter__(self):
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------- cameras
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics in pixels for an image of `width_px` × `height_px`."""
+
+    width_px: int
+    height_px: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class Frame:
+    """One capture. `depth_m` is H×W float32 metres, 0 where the camera has no return."""
+
+    depth_m: np.ndarray
+    intrinsics: CameraIntrinsics
+    T_base_cam: np.ndarray  # 4×4, hand-eye calibration (paper eq. 3)
+    stamp_s: float
+    serial: str
+    color: np.ndarray | None = None  # H×W×3 uint8, registered to depth
+
+    @property
+    def K(self) -> np.ndarray:
+        return self.intrinsics.K
+
+
+class Camera(Device):
+    @abc.abstractmethod
+    def capture(self, timeout_s: float = 2.0) -> Frame: ...
+
+    @property
+    @abc.abstractmethod
+    def serial(self) -> str: ...
+
+
+# ---------------------------------------------------------------- arms
+class ArmState(enum.Enum):
+    IDLE = "idle"
+    MOVING = "moving"
+    STOPPED = "stopped"  # halted by stop(); healthy, accepts new motion
+    FAULT = "fault"  # needs clear_fault()
+    ESTOP = "estop"  # needs clear_fault() once the e-stop is released
+
+
+@dataclass(frozen=True)
+class ArmStatus:
+    state: ArmState
+    error_code: int | None = None
+    message: str = ""
+    joint_velocity_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(6))
+
+
+@dataclass(frozen=True)
+class MoveResult:
+    completed: bool  # False when stop() interrupted it
+    duration_s: float  # device (or simulated) time the move took
+
+
+class Arm(Device):
+    """An arm that executes joint trajectories. Every trajectory is checked against
+    `safety` (joint limits + workspace box) here, before any driver sends it."""
+
+    def __init__(self, safety: SafetyLimits) -> None:
+        super().__init__()
+        self.safety = safety
+
+    def execute(self, trajectory: JointTrajectory, timeout_s: float) -> MoveResult:
+        """Run `trajectory` to the end (blocking); raises SafetyViolation before moving
+        if any sample leaves the joint limits or the workspace box."""
+        self._require_connected()
+        problem = self.safety.check_trajectory(trajectory)
+        if problem is not None:
+            raise SafetyViolation(problem)
+        return self._execute(trajectory, timeout_s)
+
+    @abc.abstractmethod
+    def _execute(self, trajectory: JointTrajectory, timeout_s: float) -> MoveResult: ...
+
+    @abc.abstractmethod
+    def get_joint_positions(self) -> np.ndarray:
+        """Measured joint positions, rad."""
+
+    @abc.abstractmethod
+    def get_tcp_pose(self) -> np.ndarray:
+        """T_base_tcp, 4×4."""
+
+    @abc.abstractmethod
+    def stop(self) -> None:
+        """Halt motion now; safe to call from another thread while execute() runs."""
+
+    @abc.abstractmethod
+    def get_status(self) -> ArmStatus: ...
+
+    @abc.abstractmethod
+    def clear_fault(self, timeout_s: float = 5.0) -> None:
+        """Clear a fault / released e-stop; raises DeviceFault if the device stays unhealthy."""
+
+    def emergency_stop(self) -> None:
+        """Stop at once and latch ESTOP until clear_fault(); drivers override with the
+        vendor's e-stop command."""
+        self.stop()
+
+
+# ---------------------------------------------------------------- grippers
+@dataclass(frozen=True)
+class GripResult:
+    caught: bool
+    width_m: float
+
+
+class Gripper(Device):
+    @property
+    @abc.abstractmethod
+    def max_opening_m(self) -> float: ...
+
+    @abc.abstractmethod
+    def open(self, timeout_s: float = 3.0) -> None: ...
+
+    @abc.abstractmethod
+    def close_jaws(self, timeout_s: float = 3.0) -> GripResult:
+        """Close until contact or fully shut; `caught` says whether something is held."""
+
+    @abc.abstractmethod
+    def width_m(self) -> float: ...

@@ -1,0 +1,50 @@
+"""Device specs handed to drivers: plain dataclasses built by `cell` from validated YAML."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from hal.base import CameraIntrinsics
+
+
+@dataclass(frozen=True)
+class DepthNoise:
+    """Per-device depth-noise model used by the camera twin (metres).
+
+    sigma(z) = relative_sigma * z + quadratic_sigma_per_m * z**2 (+ quantisation to quantum_m),
+    plus dropout of pixels at depth edges (edge_dropout_prob where the depth jumps by more
+    than edge_jump_m between neighbours) and random holes (hole_fraction of the image in
+    blobs of hole_radius_px)."""
+
+    relative_sigma: float = 0.0
+    quadratic_sigma_per_m: float = 0.0
+    quantum_m: float = 0.0
+    edge_jump_m: float = 0.01
+    edge_dropout_prob: float = 0.0
+    hole_fraction: float = 0.0
+    hole_radius_px: int = 3
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    model: str
+    intrinsics: CameraIntrinsics
+    depth_min_m: float
+    depth_max_m: float
+    noise: DepthNoise
+    serial: str = ""
+    has_color: bool = True
+
+
+@dataclass(frozen=True)
+class GripperSpec:
+    """Parallel-jaw gripper. TCP sits between the fingertip pads; jaws close along TCP x."""
+
+    model: str
+    max_opening_m: float
+    min_width_m: float = 0.002  # a closed width below this means nothing is held
+    finger_depth_m: float = 0.04  # pad length along the tool z axis
+    finger_width_m: float = 0.02  # pad extent along TCP y
+    finger_thickness_m: float = 0.008  # pad extent along TCP x (outside the opening)
+    close_time_s: float = 0.6
+    options: dict = field(default_factory=dict)

@@ -1,0 +1,39 @@
+"""State shared by the twins of one simulated cell: world, simulated clock, speed factor,
+current TCP pose and the object the gripper holds."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from simulators.world import World
+
+
+@dataclass
+class SimContext:
+    world: World
+    speed_factor: float = 10.0  # simulated seconds per wall second; inf = no sleeping
+    seed: int = 0
+    sim_time_s: float = 0.0
+    T_base_tcp: np.ndarray = field(default_factory=lambda: np.eye(4))
+    held_obj_id: int | None = None
+    T_tcp_held: np.ndarray | None = None  # pose of the held object in the TCP frame
+    place_region_min_m: np.ndarray | None = None  # released above this box = placed
+    place_region_max_m: np.ndarray | None = None
+    objects_placed: int = 0
+    lock: threading.RLock = field(default_factory=threading.RLock)
+
+    def advance(self, dt_s: float) -> None:
+        with self.lock:
+            self.sim_time_s += dt_s
+
+    def set_tcp(self, T_base_tcp: np.ndarray) -> None:
+        """Move the TCP; a held object travels with it."""
+        with self.lock:
+            self.T_base_tcp = np.array(T_base_tcp, dtype=float)
+            if self.held_obj_id is not None and self.T_tcp_held is not None:
+                obj = self.world.get(self.held_obj_id)
+                obj.T_base_obj = self.T_base_tcp @ self.T_tcp_held
+                self.world.touch()
