@@ -7,11 +7,43 @@ from typing import Protocol
 
 import numpy as np
 
+from perception.errors import InvalidInput
+
 
 @dataclass
 class PointCloud:
     p_base: np.ndarray  # (N, 3) float64, robot base frame
     rgb: np.ndarray | None = None  # (N, 3) uint8
+
+
+@dataclass(frozen=True)
+class TablePlane:
+    """Table top {p : normal · p = offset_m} in the base frame; `normal` is a unit vector
+    pointing up (normal[2] > 0), so `height_above` is positive above the table."""
+
+    normal: np.ndarray  # (3,)
+    offset_m: float
+
+    def __post_init__(self) -> None:
+        n = np.asarray(self.normal, dtype=float)
+        if n.shape != (3,) or not np.all(np.isfinite(n)) or not np.isfinite(self.offset_m):
+            raise InvalidInput(f"table plane needs a finite (3,) normal, got {self.normal!r}")
+        if abs(np.linalg.norm(n) - 1.0) > 1e-6 or n[2] <= 0.0:
+            raise InvalidInput(f"table plane normal must be a unit vector pointing up, got {n}")
+        object.__setattr__(self, "normal", n)
+
+    @classmethod
+    def horizontal(cls, z_m: float) -> "TablePlane":
+        return cls(np.array([0.0, 0.0, 1.0]), float(z_m))
+
+    def height_above(self, p_base: np.ndarray) -> np.ndarray:
+        """Signed distance of (N, 3) points from the plane, metres, positive above."""
+        return np.asarray(p_base, dtype=float) @ self.normal - self.offset_m
+
+    def z_at(self, x_m: float, y_m: float) -> float:
+        """z of the table top below (x, y)."""
+        n = self.normal
+        return float((self.offset_m - n[0] * x_m - n[1] * y_m) / n[2])
 
 
 @dataclass

@@ -20,7 +20,9 @@ limits:
   velocity: [2.09, 2.09, 2.09, 2.09, 2.09, 2.09]
   acceleration: [4.0, 4.0, 4.0, 6.0, 6.0, 6.0]
   jerk: [30.0, 30.0, 30.0, 60.0, 60.0, 60.0]
-home: [0.0, 0.0, 1.5708, 0.0, -1.5708, 0.0]
+# Home: TCP at (0.30, -0.20, 0.40) m, tool z straight down, tool x along base x (yaw 0);
+# inside the workspace box, off the camera's view of the pick area, elbow up.
+home: [2.151803, -0.295423, 1.555758, 0.310462, -1.570796, -2.560586]
 driver_defaults:
   host: 192.168.5.1
   port: 29999

@@ -18,7 +18,9 @@ limits:
   # Planning limits (the arm accepts more); chosen for smooth, repeatable picks.
   acceleration: [5.0, 5.0, 6.0, 8.0, 8.0, 8.0]
   jerk: [40.0, 40.0, 50.0, 80.0, 80.0, 80.0]
-home: [0.0, -1.5708, 1.5708, -1.5708, 1.5708, 0.0]
+# Home: TCP at (0.30, -0.20, 0.40) m, tool z straight down, tool x along base x (yaw 0);
+# inside the workspace box, off the camera's view of the pick area, elbow up.
+home: [-0.933184, -1.875942, 1.477792, -1.172646, 1.570796, -2.503980]
 driver_defaults:
   host: 192.168.1.200
   port: 8055

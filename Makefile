@@ -1,0 +1,24 @@
+# Quick start: `make demo` (set up if needed, run both simulated systems) and `make test`.
+VENV := .venv
+PY := $(VENV)/bin/python
+SETUP_STAMP := $(VENV)/.cdrgp-installed
+
+.PHONY: setup demo test test-fast clean
+
+$(SETUP_STAMP): pyproject.toml scripts/setup.sh
+	bash scripts/setup.sh
+
+setup: $(SETUP_STAMP)
+
+demo: $(SETUP_STAMP)
+	$(VENV)/bin/cell run --config configs/system1.yaml --sim --scenario 1 --seed 0 --out runs/demo-system1
+	$(VENV)/bin/cell run --config configs/system2.yaml --sim --scenario 1 --seed 0 --out runs/demo-system2
+
+test: $(SETUP_STAMP)
+	$(PY) -m pytest -q
+
+test-fast: $(SETUP_STAMP)
+	$(PY) -m pytest -q -m "not integration"
+
+clean:
+	rm -rf runs .pytest_cache

@@ -1,0 +1,348 @@
+"""The cell controller: runs paper Alg. 1 on real or simulated devices.
+
+The run loop is the only place that calls devices. Each state has one action that does
+one step and returns the name of the trigger to fire next; the state machine
+(cell/machine.py) decides where that leads. A device or planning error stops the arm and
+routes to `fault`, which only an operator `reset` leaves.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from cell.config import SystemConfig
+from cell.machine import State, attach_machine
+from cell.wiring import Devices, T_base_cam_of, workspace_of
+from hal.base import Frame
+from hal.errors import DeviceError
+from motion.errors import MotionError
+from motion.ik import solve_ik
+from motion.trajectory import plan_joint_move, plan_linear_move
+from motion.types import JointTrajectory
+from perception.deproject import frame_to_cloud
+from perception.errors import PerceptionError
+from perception.grasp import grasp_pose
+from perception.scoring import grasp_order
+from perception.types import Detector, GraspCandidate, Instance, PointCloud
+
+log = logging.getLogger("cell")
+
+TERMINAL = (State.done, State.fault, State.estopped, State.idle)
+
+
+def tool_down_pose(xyz: np.ndarray, yaw_rad: float) -> np.ndarray:
+    """T_base_tcp with the tool z axis pointing down and jaws closing along Rz(yaw)·x."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])  # Rz(yaw)·diag(1,-1,-1)
+    T[:3, 3] = xyz
+    return T
+
+
+@dataclass
+class Spot:
+    """A place on the table where grasps keep failing (paper-free safeguard)."""
+
+    xy_m: np.ndarray
+    failures: int = 0
+    given_up: bool = False
+
+
+@dataclass
+class CycleRecord:
+    cycle: int
+    wall_start_s: float
+    sim_start_s: float | None
+    n_instances: int = 0
+    scores: list[float] = field(default_factory=list)
+    chosen: int | None = None
+    grasp: dict | None = None
+    outcome: str = ""
+    reason: str = ""
+    perception_ms: float = 0.0
+    planning_ms: float = 0.0
+    wall_s: float = 0.0
+    sim_s: float | None = None
+
+    def as_json(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in ("wall_start_s", "sim_start_s")}
+
+
+class CellController:
+    """Model of the cell state machine; `run()` drives it until done, fault or e-stop."""
+
+    state: State
+
+    def __init__(self, cfg: SystemConfig, devices: Devices, detector: Detector,
+                 on_cycle: Callable[[CycleRecord, "CellController"], None] | None = None):
+        self.cfg = cfg
+        self.dev = devices
+        self.detector = detector
+        self.on_cycle = on_cycle
+        self.workspace = workspace_of(cfg)
+        self.T_base_cam = T_base_cam_of(cfg)
+        self.limits = devices.model.spec.limits
+        self.paused_from: State | None = None
+        self.cycle = 0
+        self.attempts = 0
+        self.objects_picked = 0
+        self.spots: list[Spot] = []
+        self.fault_reason = ""
+        self.end_reason = ""
+        self.records: list[CycleRecord] = []
+        self.transitions_log: list[tuple[float, str, str, str]] = []
+        # per-cycle working data
+        self.rec: CycleRecord | None = None
+        self.frame: Frame | None = None
+        self.cloud: PointCloud | None = None
+        self.instances: list[Instance] = []
+        self.grasp: GraspCandidate | None = None
+        self.approach_plan: list[JointTrajectory] = []
+        attach_machine(self)
+        self._actions = {
+            State.capturing: self._capture,
+            State.detecting: self._detect,
+            State.selecting: self._select,
+            State.approaching: self._approach,
+            State.grasping: self._grasp,
+            State.lifting: self._lift,
+            State.placing: self._place,
+            State.retreating: self._retreat,
+        }
+
+    # ------------------------------------------------------------ machine callbacks
+    def on_transition(self, event) -> None:
+        src, dst = event.transition.source, event.transition.dest
+        self.transitions_log.append((time.time(), event.event.name, src, dst))
+        log.info("transition %s: %s -> %s", event.event.name, src, dst)
+
+    def remember_paused_from(self, event) -> None:
+        self.paused_from = self.state
+
+    # ------------------------------------------------------------ run loop
+    def run(self, max_cycles: int) -> str:
+        """Home the arm, then cycle until done / fault / e-stop / max_cycles.
+        Returns the end state name ("done", "fault", "estopped", "max_cycles")."""
+        try:
+            self._execute([self._joint_move(self.dev.model.spec.home_rad, "home")])
+        except (DeviceError, MotionError) as exc:
+            self._to_fault(f"homing failed: {exc}")
+            return self.state.value
+        self.start()
+        while self.state not in TERMINAL:
+            if self.state is State.capturing:
+                if self.cycle >= max_cycles:
+                    self.end_reason = f"stopped after max_cycles={max_cycles}"
+                    self._finish_cycle()
+                    return "max_cycles"
+                self._begin_cycle()
+            try:
+                trigger = self._actions[self.state]()
+            except (DeviceError, MotionError, PerceptionError) as exc:
+                self._to_fault(f"{self.state.value}: {type(exc).__name__}: {exc}")
+                break
+            if trigger == "retreated" or trigger == "nothing_left":
+                self._finish_cycle()
+            self.trigger(trigger)
+        return self.state.value
+
+    def _to_fault(self, reason: str) -> None:
+        self.fault_reason = reason
+        log.error("fault: %s", reason)
+        try:
+            self.dev.arm.stop()
+        except DeviceError as exc:  # the arm may be the faulty device; keep the first reason
+            log.error("stop after fault failed: %s", exc)
+        if self.rec is not None:
+            self.rec.outcome, self.rec.reason = "fault", reason
+            self._finish_cycle()
+        self.fail()
+
+    def _sim_time(self) -> float | None:
+        return None if self.dev.sim is None else self.dev.sim.sim_time_s
+
+    def _begin_cycle(self) -> None:
+        self.cycle += 1
+        self.rec = CycleRecord(self.cycle, time.perf_counter(), self._sim_time())
+
+    def _finish_cycle(self) -> None:
+        rec = self.rec
+        if rec is None:
+            return
+        rec.wall_s = round(time.perf_counter() - rec.wall_start_s, 4)
+        if rec.sim_start_s is not None:
+            rec.sim_s = round(self._sim_time() - rec.sim_start_s, 4)
+        self.records.append(rec)
+        if self.on_cycle is not None:
+            self.on_cycle(rec, self)
+        self.rec = None
+
+    # ------------------------------------------------------------ motion helpers
+    def _timed_plan(self, fn, *args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            if self.rec is not None:
+                self.rec.planning_ms += (time.perf_counter() - t0) * 1e3
+
+    def _joint_move(self, q_goal: np.ndarray, label: str) -> JointTrajectory:
+        q_now = self.dev.arm.get_joint_positions()
+        return self._timed_plan(plan_joint_move, q_now, np.asarray(q_goal), self.limits, label=label)
+
+    def _linear_move(self, q_start: np.ndarray, T_goal: np.ndarray, label: str) -> JointTrajectory:
+        return self._timed_plan(plan_linear_move, self.dev.model, q_start, T_goal, self.limits,
+                                self.cfg.system.motion.linear_speed_m_s, label=label)
+
+    def _ik(self, T_goal: np.ndarray, q_seed: np.ndarray) -> np.ndarray:
+        return self._timed_plan(solve_ik, self.dev.model, T_goal, q_seed)
+
+    def _execute(self, segments: list[JointTrajectory]) -> None:
+        timeout = self.cfg.system.cell.move_timeout_s
+        for seg in segments:
+            result = self.dev.arm.execute(seg, timeout_s=timeout)
+            if not result.completed:
+                raise DeviceError(f"move '{seg.label}' was interrupted")
+
+    # ------------------------------------------------------------ spots
+    def _spot_of(self, center: np.ndarray) -> Spot | None:
+        r = self.cfg.system.cell.spot_radius_m
+        for spot in self.spots:
+            if np.linalg.norm(spot.xy_m - center[:2]) <= r:
+                return spot
+        return None
+
+    def _record_failure(self, center: np.ndarray, reason: str, give_up_now: bool = False) -> None:
+        spot = self._spot_of(center)
+        if spot is None:
+            spot = Spot(np.asarray(center[:2], dtype=float))
+            self.spots.append(spot)
+        spot.failures += 1
+        limit = self.cfg.system.cell.max_attempts_per_spot
+        if (give_up_now or spot.failures >= limit) and not spot.given_up:
+            spot.given_up = True
+            log.warning("giving up the spot at x=%.3f y=%.3f m after %d failure(s): %s",
+                        spot.xy_m[0], spot.xy_m[1], spot.failures, reason)
+
+    def given_up_spots(self) -> list[Spot]:
+        return [s for s in self.spots if s.given_up]
+
+    # ------------------------------------------------------------ state actions
+    def _capture(self) -> str:
+        self.frame = self.dev.camera.capture(timeout_s=5.0)
+        return "captured"
+
+    def _detect(self) -> str:
+        t0 = time.perf_counter()
+        f = self.frame
+        self.cloud = frame_to_cloud(f.depth_m, f.K, self.T_base_cam, f.color)
+        self.instances = self.detector.detect(self.cloud, self.workspace.min_m, self.workspace.max_m)
+        self.rec.perception_ms = round((time.perf_counter() - t0) * 1e3, 2)
+        self.rec.n_instances = len(self.instances)
+        self.rec.scores = [round(float(i.score), 4) for i in self.instances]
+        return "detected"
+
+    def _select(self) -> str:
+        """Alg. 1: stop when max(SC) < C_θ, else take the highest-scoring graspable one."""
+        s = self.cfg.system
+        ranked = grasp_order(self.instances, s.perception.c_theta)
+        g = self.cfg.gripper
+        for inst in ranked:
+            spot = self._spot_of(inst.center_base)
+            if spot is not None and spot.given_up:
+                continue
+            pts = self.cloud.p_base[inst.point_idx]
+            try:
+                grasp = grasp_pose(pts, inst.center_base, self.detector.table_plane(),
+                                   max_opening_m=g.max_opening_m, finger_depth_m=g.finger_depth_m)
+                self.approach_plan = self._plan_approach(grasp)
+            except (PerceptionError, MotionError) as exc:
+                self._record_failure(inst.center_base, str(exc), give_up_now=True)
+                continue
+            self.grasp = grasp
+            self.rec.chosen = inst.instance_id
+            self.rec.grasp = {"center_m": np.round(grasp.center_base, 4).tolist(),
+                              "yaw_rad": round(float(grasp.yaw_rad), 4),
+                              "width_m": round(float(grasp.width_m), 4),
+                              "score": round(float(inst.score), 4)}
+            return "selected"
+        gone = self.given_up_spots()
+        self.end_reason = (f"no instance scores >= C_theta={s.perception.c_theta}" if not gone else
+                           f"no graspable instance left; gave up {len(gone)} spot(s): " +
+                           ", ".join(f"({p.xy_m[0]:.3f}, {p.xy_m[1]:.3f})" for p in gone))
+        self.rec.outcome = "done"
+        self.rec.reason = self.end_reason
+        return "nothing_left"
+
+    def _plan_approach(self, grasp: GraspCandidate) -> list[JointTrajectory]:
+        """Joint move to the pre-grasp pose above the object, then straight down the tool axis."""
+        T_grasp = grasp.T_base_tcp
+        T_pre = T_grasp.copy()
+        T_pre[2, 3] = grasp.top_z_m + self.cfg.system.motion.approach_height_m
+        home = self.dev.model.spec.home_rad
+        q_pre = self._ik(T_pre, home)
+        for T in (T_pre, T_grasp):
+            problem = self.dev.safety.check_pose(T)
+            if problem:
+                raise MotionError(problem)
+        transit = self._joint_move(q_pre, "transit")
+        descend = self._linear_move(q_pre, T_grasp, "descend")
+        return [transit, descend]
+
+    def _approach(self) -> str:
+        self.dev.gripper.open(timeout_s=5.0)
+        self._execute(self.approach_plan)
+        return "approached"
+
+    def _grasp(self) -> str:
+        self.attempts += 1
+        result = self.dev.gripper.close_jaws(timeout_s=5.0)
+        if result.caught:
+            return "caught"
+        reason = getattr(self.dev.gripper, "last_reason", "") or "gripper closed on nothing"
+        self.rec.outcome, self.rec.reason = "missed", reason
+        self._record_failure(self.grasp.center_base, reason)
+        self.dev.gripper.open(timeout_s=5.0)
+        return "missed"
+
+    def _lift_pose(self) -> np.ndarray:
+        T = self.dev.arm.get_tcp_pose().copy()
+        T[2, 3] = max(T[2, 3], self.grasp.top_z_m) + self.cfg.system.motion.lift_height_m
+        return T
+
+    def _lift(self) -> str:
+        q = self.dev.arm.get_joint_positions()
+        self._execute([self._linear_move(q, self._lift_pose(), "lift")])
+        if self.dev.gripper.width_m() < self.cfg.gripper.min_width_m:
+            reason = getattr(self.dev.gripper, "last_reason", "") or "object slipped out while lifting"
+            self.rec.outcome, self.rec.reason = "slipped", reason
+            self._record_failure(self.grasp.center_base, reason)
+            return "slipped"
+        return "lifted"
+
+    def _place(self) -> str:
+        place = self.cfg.system.place
+        T_place = tool_down_pose(np.asarray(place.xyz, dtype=float), place.yaw_rad)
+        q_place = self._ik(T_place, self.dev.arm.get_joint_positions())
+        self._execute([self._joint_move(q_place, "to_place")])
+        self.dev.gripper.open(timeout_s=5.0)
+        self.objects_picked += 1
+        self.rec.outcome = "placed"
+        return "placed"
+
+    def _retreat(self) -> str:
+        segments = []
+        T_now = self.dev.arm.get_tcp_pose()
+        floor_z = self.grasp.top_z_m + self.cfg.system.motion.approach_height_m
+        if T_now[2, 3] < floor_z:  # after a miss the fingers are still down at the object
+            T_up = T_now.copy()
+            T_up[2, 3] = floor_z
+            segments.append(self._linear_move(self.dev.arm.get_joint_positions(), T_up, "retreat_up"))
+            self._execute(segments)
+        self._execute([self._joint_move(self.dev.model.spec.home_rad, "home")])
+        return "retreated"

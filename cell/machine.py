@@ -1,0 +1,73 @@
+"""The cell's declarative state machine (paper Alg. 1 as states and transitions).
+
+States are an Enum, transitions are data; the controller (cell/controller.py) is the
+model. `estop` is reachable from every state; faults route to `fault`; both leave only
+by `reset`.
+"""
+
+from __future__ import annotations
+
+import enum
+
+from transitions import Machine
+
+
+class State(enum.Enum):
+    idle = "idle"
+    capturing = "capturing"
+    detecting = "detecting"
+    selecting = "selecting"
+    approaching = "approaching"
+    grasping = "grasping"
+    lifting = "lifting"
+    placing = "placing"
+    retreating = "retreating"
+    done = "done"
+    paused = "paused"
+    fault = "fault"
+    estopped = "estopped"
+
+
+S = State
+CYCLE_STATES = [S.capturing, S.detecting, S.selecting, S.approaching, S.grasping, S.lifting,
+                S.placing, S.retreating]
+# States from which a `pause` is honoured: the arm is at rest between two steps.
+PAUSABLE = CYCLE_STATES
+
+TRANSITIONS = [
+    {"trigger": "start", "source": [S.idle, S.done], "dest": S.capturing},
+    {"trigger": "captured", "source": S.capturing, "dest": S.detecting},
+    {"trigger": "detected", "source": S.detecting, "dest": S.selecting},
+    {"trigger": "selected", "source": S.selecting, "dest": S.approaching},
+    {"trigger": "nothing_left", "source": S.selecting, "dest": S.done},  # max(SC) < C_θ
+    {"trigger": "approached", "source": S.approaching, "dest": S.grasping},
+    {"trigger": "caught", "source": S.grasping, "dest": S.lifting},
+    {"trigger": "missed", "source": S.grasping, "dest": S.retreating},
+    {"trigger": "lifted", "source": S.lifting, "dest": S.placing},
+    {"trigger": "slipped", "source": S.lifting, "dest": S.retreating},
+    {"trigger": "placed", "source": S.placing, "dest": S.retreating},
+    {"trigger": "retreated", "source": S.retreating, "dest": S.capturing},
+    {"trigger": "stop_cycling", "source": S.retreating, "dest": S.idle},
+    {"trigger": "pause", "source": PAUSABLE, "dest": S.paused, "before": "remember_paused_from"},
+    # `resume` returns to the state the pause interrupted: one transition per candidate,
+    # guarded by the remembered state.
+    *[{"trigger": "resume", "source": S.paused, "dest": st,
+       "conditions": (lambda event, st=st: event.model.paused_from is st)} for st in PAUSABLE],
+    {"trigger": "fail", "source": "*", "dest": S.fault},
+    {"trigger": "estop", "source": "*", "dest": S.estopped},
+    {"trigger": "reset", "source": [S.fault, S.estopped], "dest": S.idle},
+]
+
+
+def attach_machine(model) -> Machine:
+    """Bind the cell machine to `model`; every transition is logged by `model.on_transition`."""
+    return Machine(
+        model=model,
+        states=State,
+        transitions=TRANSITIONS,
+        initial=S.idle,
+        queued=False,
+        auto_transitions=False,
+        after_state_change="on_transition",
+        send_event=True,
+    )

@@ -1,0 +1,107 @@
+"""Build the devices of a system from its validated config: registry lookup by `driver:`,
+or the simulated twin of the same model with `--sim`. The only module that joins hal,
+motion and simulators."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cell.config import SystemConfig
+from hal import registry
+from hal.base import Arm, Camera, CameraIntrinsics, Gripper
+from hal.specs import CameraSpec, DepthNoise, GripperSpec
+from motion.robot import RobotModel, robot_spec_from_dict
+from motion.safety import SafetyLimits
+from motion.types import WorkspaceBox
+
+
+@dataclass
+class Devices:
+    camera: Camera
+    arm: Arm
+    gripper: Gripper
+    model: RobotModel
+    safety: SafetyLimits
+    sim: object | None  # simulators.context.SimContext when simulated
+
+    def connect(self, timeout_s: float = 10.0) -> None:
+        for dev in (self.arm, self.gripper, self.camera):
+            dev.connect(timeout_s)
+
+    def close(self) -> None:
+        for dev in (self.camera, self.gripper, self.arm):
+            dev.close()
+
+
+def T_base_cam_of(cfg: SystemConfig) -> np.ndarray:
+    """Hand-eye calibration as a 4×4 (paper eq. 3: p_base = R p_cam + T)."""
+    he = cfg.system.camera.T_base_cam
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(he.R, dtype=float)
+    T[:3, 3] = he.T
+    return T
+
+
+def workspace_of(cfg: SystemConfig) -> WorkspaceBox:
+    w = cfg.system.workspace
+    return WorkspaceBox(np.asarray(w.min, dtype=float), np.asarray(w.max, dtype=float))
+
+
+def camera_spec_of(cfg: SystemConfig) -> CameraSpec:
+    cam = cfg.camera
+    return CameraSpec(
+        model=cam.model,
+        intrinsics=CameraIntrinsics(cam.resolution.width, cam.resolution.height, cam.intrinsics.fx,
+                                    cam.intrinsics.fy, cam.intrinsics.cx, cam.intrinsics.cy),
+        depth_min_m=cam.depth_range_m[0],
+        depth_max_m=cam.depth_range_m[1],
+        noise=DepthNoise(**cam.noise.model_dump()),
+        serial=str(cfg.system.camera.options.get("serial", cam.driver_defaults.get("serial", ""))),
+        has_color=cam.has_color,
+    )
+
+
+def gripper_spec_of(cfg: SystemConfig) -> GripperSpec:
+    g = cfg.gripper.model_dump(exclude={"vendor", "driver_defaults"})
+    return GripperSpec(**g)
+
+
+def build_devices(cfg: SystemConfig, *, sim: bool, scenario: int, seed: int,
+                  speed_factor: float) -> Devices:
+    model = RobotModel(robot_spec_from_dict(cfg.robot.model_dump()))
+    safety = SafetyLimits(model, workspace_of(cfg))
+    sim_ctx = None
+    if sim:
+        # Imported here: simulators are only needed for --sim.
+        from simulators.context import SimContext
+        from simulators.scenarios import make_world
+
+        place = cfg.system.place
+        sim_ctx = SimContext(world=make_world(scenario, seed), speed_factor=speed_factor, seed=seed,
+                             place_region_min_m=np.asarray(place.bin_min, dtype=float),
+                             place_region_max_m=np.asarray(place.bin_max, dtype=float))
+    s = cfg.system
+
+    def make(kind: str, ref, **kwargs):
+        cls = registry.driver_class(kind, "sim" if sim else ref.driver)
+        options = {**getattr(cfg, kind).driver_defaults, **ref.options}
+        return cls(options=options, sim=sim_ctx, **kwargs)
+
+    arm = make("arm", s.robot, model=model, safety=safety)
+    gripper = make("gripper", s.gripper, spec=gripper_spec_of(cfg))
+    camera = make("camera", s.camera, spec=camera_spec_of(cfg), T_base_cam=T_base_cam_of(cfg))
+    return Devices(camera, arm, gripper, model, safety, sim_ctx)
+
+
+def build_detector(cfg: SystemConfig):
+    """The detector named by `perception.method` (the paper's policy arrives beside it)."""
+    from perception.baseline import BaselineDetector
+    from perception.types import PerceptionParams
+
+    p = cfg.system.perception
+    params = PerceptionParams(**p.model_dump(exclude={"method"}))
+    if p.method == "baseline":
+        return BaselineDetector(params)
+    raise ValueError(f"unknown perception method {p.method!r}")

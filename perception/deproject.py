@@ -1,0 +1,85 @@
+"""Paper "Data Collection" and eq. 3: depth image → camera-frame points → robot base frame."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from perception.errors import InvalidInput
+from perception.types import PointCloud
+
+
+def _check_intrinsics(K: np.ndarray) -> np.ndarray:
+    K = np.asarray(K, dtype=float)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InvalidInput(f"K must be a finite 3×3 pinhole matrix with fx, fy > 0, got {K!r}")
+    return K
+
+
+def depth_to_points_cam(depth_m: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project a depth image through the pinhole model (paper: "Data Collection").
+
+    Pixel (u, v) with depth z becomes p_cam = (z (u − cx) / fx, z (v − cy) / fy, z).
+    Pixels with depth 0 or non-finite depth carry no return and are skipped; negative
+    depth is a driver bug and raises InvalidInput.
+
+    Returns `p_cam` (N, 3) float64 and `pixel_index` (N,) int64, the row-major flat index
+    v * W + u of each point's pixel (so colour or masks can be looked up later)."""
+    depth = np.asarray(depth_m)
+    if depth.ndim != 2 or depth.size == 0:
+        raise InvalidInput(f"depth must be a non-empty H×W image, got shape {depth.shape}")
+    K = _check_intrinsics(K)
+    flat = depth.reshape(-1)
+    # `flat > 0` is False for NaN, so one comparison drops holes and NaNs alike.
+    with np.errstate(invalid="ignore"):
+        valid = flat > 0
+        if np.any(flat < 0):
+            raise InvalidInput("depth image holds negative values")
+    valid &= np.isfinite(flat)
+    pixel_index = np.flatnonzero(valid)
+    z = flat[pixel_index].astype(np.float64)
+    v, u = np.divmod(pixel_index, depth.shape[1])
+    p_cam = np.empty((len(z), 3))
+    p_cam[:, 0] = (u - K[0, 2]) * z / K[0, 0]
+    p_cam[:, 1] = (v - K[1, 2]) * z / K[1, 1]
+    p_cam[:, 2] = z
+    return p_cam, pixel_index
+
+
+def camera_to_base(p_cam: np.ndarray, R: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Paper eq. 3 for column vectors: p_base = R p_cam + T.
+
+    The paper writes points as rows, `Cr = C · R + T`; for row vectors that matrix is Rᵀ of
+    the column-vector hand-eye rotation used here (T_base_cam = [R T; 0 1]). Works on
+    points or on instance centres alike, shape (N, 3) → (N, 3)."""
+    p_cam = np.asarray(p_cam, dtype=float)
+    R = np.asarray(R, dtype=float)
+    T = np.asarray(T, dtype=float).reshape(-1)
+    if p_cam.ndim != 2 or p_cam.shape[1] != 3:
+        raise InvalidInput(f"points must be (N, 3), got shape {p_cam.shape}")
+    if R.shape != (3, 3) or T.shape != (3,):
+        raise InvalidInput(f"R must be 3×3 and T (3,), got {R.shape} and {T.shape}")
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(T))):
+        raise InvalidInput("hand-eye calibration holds NaN/inf")
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise InvalidInput(f"R is not a rotation matrix: {R.tolist()}")
+    return p_cam @ R.T + T
+
+
+def frame_to_cloud(depth_m: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray,
+                   color: np.ndarray | None = None) -> PointCloud:
+    """Depth (+ registered colour) image → base-frame PointCloud (paper "Data Collection",
+    eq. 3). `T_base_cam` is the 4×4 hand-eye calibration; rgb is kept when `color`
+    (H×W×3 uint8, same size as depth) is given."""
+    T_base_cam = np.asarray(T_base_cam, dtype=float)
+    if T_base_cam.shape != (4, 4):
+        raise InvalidInput(f"T_base_cam must be 4×4, got shape {T_base_cam.shape}")
+    p_cam, pixel_index = depth_to_points_cam(depth_m, K)
+    p_base = camera_to_base(p_cam, T_base_cam[:3, :3], T_base_cam[:3, 3])
+    rgb = None
+    if color is not None:
+        color = np.asarray(color)
+        if color.shape != (*np.shape(depth_m), 3):
+            raise InvalidInput(f"colour must be H×W×3 like depth {np.shape(depth_m)}, "
+                               f"got {color.shape}")
+        rgb = color.reshape(-1, 3)[pixel_index].astype(np.uint8)
+    return PointCloud(p_base=p_base, rgb=rgb)

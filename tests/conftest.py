@@ -1,0 +1,15 @@
+import shutil
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
+
+
+@pytest.fixture
+def config_copy(tmp_path: Path) -> Path:
+    """A writable copy of configs/ so a test can break one file."""
+    dst = tmp_path / "configs"
+    shutil.copytree(CONFIGS, dst)
+    return dst
