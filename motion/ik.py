@@ -4,8 +4,8 @@ Each attempt iterates dq = -J⁺ e with e = log6(T_tcp_target in the current TCP
 J = d e/dq = -Jlog6(e)·J_tcp_local, steps capped at MAX_STEP_RAD and q clamped to the
 joint limits after every step. The seed is tried first (its converged solution continues
 the seed's branch and is returned directly); otherwise deterministic random restarts run
-and the converged solution nearest the seed wins. Joints whose range spans more than 2π are shifted by ±2π
-to the equivalent angle nearest the seed.
+and the converged solution nearest the seed wins. Joints whose range spans more than 2π
+are moved by whole turns to the equivalent angle nearest the seed (within limits).
 """
 
 from __future__ import annotations
@@ -35,11 +35,10 @@ def solve_ik(
 ) -> np.ndarray:
     """Joint positions (rad) that put the TCP at `T_base_tcp_target`, nearest `q_seed`.
 
-    Raises IKFailed with the best residual when no attempt converges within tolerance.
+    A seed just outside the limits (an encoder reading at a limit) is clamped for the
+    search. Raises IKFailed with the best residual when no attempt converges.
     """
     q_seed = np.asarray(q_seed, dtype=float)
-    if not model.within_limits(q_seed, tol=1e-6):
-        raise ValueError(f"IK seed {np.round(q_seed, 4).tolist()} is outside the joint limits")
     target = pin.SE3(np.asarray(T_base_tcp_target, dtype=float))
     lower, upper = model.limits.lower_rad, model.limits.upper_rad
     best_residual = (np.inf, np.inf)
@@ -52,7 +51,7 @@ def solve_ik(
             if sum(residual) < sum(best_residual):
                 best_residual = residual
             return None
-        return _nearest_equivalent(q, q_seed, lower, upper)
+        return nearest_equivalent(q, q_seed, lower, upper)
 
     q = attempt(np.clip(q_seed, lower, upper))
     if q is not None:
@@ -101,7 +100,7 @@ def _converge(
     return None, (pos_err, rot_err)
 
 
-def _nearest_equivalent(
+def nearest_equivalent(
     q: np.ndarray, q_ref: np.ndarray, lower: np.ndarray, upper: np.ndarray
 ) -> np.ndarray:
     """q with each joint moved by whole turns to the in-limit copy nearest q_ref."""

@@ -166,8 +166,8 @@ def robot_spec_from_dict(d: dict) -> RobotSpec:
     )
     if np.any(limits.lower_rad >= limits.upper_rad):
         raise ValueError(f"{where}: position_lower must be below position_upper on every joint")
-    for key, v in (("velocity", limits.velocity_rad_s), ("acceleration", limits.acceleration_rad_s2),
-                   ("jerk", limits.jerk_rad_s3)):
+    for key, v in (("velocity", limits.velocity_rad_s),
+                   ("acceleration", limits.acceleration_rad_s2), ("jerk", limits.jerk_rad_s3)):
         if np.any(v <= 0):
             raise ValueError(f"{where}.{key}: every value must be positive, got {v.tolist()}")
     home = _vector(d, "home", name)

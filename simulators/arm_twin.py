@@ -1,0 +1,154 @@
+"""Digital twin of a 6-axis arm: plays joint trajectories on the simulated clock.
+
+Each trajectory sample advances `SimContext.sim_time_s` by its interval, moves the shared
+TCP pose, and waits interval / speed_factor of wall time (no wait when it is inf).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+
+from hal.base import Arm, ArmState, ArmStatus, MoveResult
+from hal.errors import DeviceFault, DeviceTimeout, SafetyViolation
+from hal.registry import register
+from motion.robot import RobotModel
+from motion.safety import SafetyLimits
+from motion.types import JointTrajectory
+from simulators.context import SimContext
+
+START_TOL_RAD = 1e-3  # a trajectory must start where the arm is, or a real arm would lurch
+
+
+@register("arm", "sim")
+class SimArm(Arm):
+    """Simulated arm starting at the model's home; `inject_fault` drives the fault paths."""
+
+    def __init__(
+        self, model: RobotModel, safety: SafetyLimits, options: dict, sim: SimContext
+    ) -> None:
+        super().__init__(safety)
+        self.model = model
+        self.options = dict(options)  # real-arm options (host, port) mean nothing here
+        self.sim = sim
+        self._lock = threading.Lock()
+        self._halt = threading.Event()  # set by stop / e-stop / fault: the move ends now
+        self._q = model.home_rad
+        self._qd = np.zeros_like(self._q)
+        self._state = ArmState.IDLE
+        self._error_code: int | None = None
+        self._message = ""
+        self._fault_persists = False
+
+    # ------------------------------------------------------------ lifecycle
+    def _connect(self, timeout_s: float) -> None:
+        self.sim.set_tcp(self.model.fk(self.get_joint_positions()))
+
+    def _close(self) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------ motion
+    def _execute(self, trajectory: JointTrajectory, timeout_s: float) -> MoveResult:
+        with self._lock:
+            self._raise_if_unhealthy()
+            offset = float(np.max(np.abs(trajectory.q_rad[0] - self._q)))
+            if offset > START_TOL_RAD:
+                raise SafetyViolation(
+                    f"trajectory {trajectory.label!r} starts {offset:.4f} rad away from the "
+                    f"arm's current joint positions (tolerance {START_TOL_RAD} rad)"
+                )
+            self._halt.clear()
+            self._state = ArmState.MOVING
+        wall_start = time.monotonic()
+        speed = self.sim.speed_factor
+        t = trajectory.t_s
+        for i in range(1, len(t)):
+            if not math.isinf(speed):
+                wait_s = wall_start + t[i] / speed - time.monotonic()
+                # Waiting on the halt event lets stop() cut the wait short.
+                if wait_s > 0:
+                    self._halt.wait(wait_s)
+            if self._halt.is_set():
+                return self._halted(trajectory, float(t[i - 1]))
+            if time.monotonic() - wall_start > timeout_s:
+                self._finish(ArmState.STOPPED)
+                raise DeviceTimeout(
+                    f"trajectory {trajectory.label!r} ({trajectory.duration_s:.2f} s) did not "
+                    f"finish within {timeout_s:.2f} s of wall time"
+                )
+            self.sim.advance(float(t[i] - t[i - 1]))
+            with self._lock:
+                self._q = trajectory.q_rad[i].copy()
+                self._qd = trajectory.qd_rad_s[i].copy()
+            self.sim.set_tcp(self.model.fk(trajectory.q_rad[i]))
+        self._finish(ArmState.IDLE)
+        return MoveResult(completed=True, duration_s=trajectory.duration_s)
+
+    def _halted(self, trajectory: JointTrajectory, reached_s: float) -> MoveResult:
+        """End a move cut short by stop(), an e-stop or a fault; the arm holds its pose."""
+        with self._lock:
+            self._qd = np.zeros_like(self._q)
+            if self._state == ArmState.MOVING:
+                self._state = ArmState.STOPPED
+                return MoveResult(completed=False, duration_s=reached_s)
+            state, code, message = self._state, self._error_code, self._message
+        what = "emergency stop" if state == ArmState.ESTOP else message
+        raise DeviceFault(f"{what} during trajectory {trajectory.label!r}", code)
+
+    def _finish(self, state: ArmState) -> None:
+        with self._lock:
+            self._qd = np.zeros_like(self._q)
+            if self._state == ArmState.MOVING:
+                self._state = state
+
+    def _raise_if_unhealthy(self) -> None:
+        if self._state == ArmState.ESTOP:
+            raise DeviceFault("emergency stop is latched; call clear_fault()")
+        if self._state == ArmState.FAULT:
+            raise DeviceFault(f"arm is faulted: {self._message}; call clear_fault()",
+                              self._error_code)
+
+    def stop(self) -> None:
+        self._halt.set()
+
+    def emergency_stop(self) -> None:
+        with self._lock:
+            self._state = ArmState.ESTOP
+            self._message = "emergency stop"
+        self._halt.set()
+
+    def inject_fault(self, code: int, message: str, persistent: bool = False) -> None:
+        """Test hook: the arm faults now (a running move ends with DeviceFault); with
+        `persistent`, clear_fault() fails too, as for a fault that needs a technician."""
+        with self._lock:
+            if self._state != ArmState.ESTOP:
+                self._state = ArmState.FAULT
+                self._error_code, self._message = code, message
+            self._fault_persists = persistent
+        self._halt.set()
+
+    def clear_fault(self, timeout_s: float = 5.0) -> None:
+        with self._lock:
+            if self._state not in (ArmState.FAULT, ArmState.ESTOP):
+                return
+            if self._fault_persists:
+                raise DeviceFault(f"fault persists after clear: {self._message}",
+                                  self._error_code)
+            self._state = ArmState.IDLE
+            self._error_code, self._message = None, ""
+
+    # ------------------------------------------------------------ state
+    def get_status(self) -> ArmStatus:
+        with self._lock:
+            return ArmStatus(state=self._state, error_code=self._error_code,
+                             message=self._message, joint_velocity_rad_s=self._qd.copy())
+
+    def get_joint_positions(self) -> np.ndarray:
+        with self._lock:
+            return self._q.copy()
+
+    def get_tcp_pose(self) -> np.ndarray:
+        return self.model.fk(self.get_joint_positions())
