@@ -1,0 +1,350 @@
+"""Seeded tabletop scenes mirroring the paper's grasping scenarios (Experiment section).
+
+Base frame = robot base frame. The table top is the plane through (0.5, -0.1, 0) with a
+seeded tilt of 0.2°–0.8°; every object stands on it (or on a flat top of another object)
+with its z axis along the table normal, inside the pick area. Static structure: the table
+slab, a fixture post outside the workspace box and the place bin.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from simulators import shapes
+from simulators.geometry import (PENETRATION_TOL_M, convex_polygon_distance, footprint_xy,
+                                 interpenetration_depth, objects_touching)
+from simulators.shapes import Shape, make_shape
+from simulators.world import SimObject, World
+
+SCENARIOS: dict[int, str] = {
+    1: "seen rectangular blocks, not stacked, well apart",
+    2: "unseen building-block shapes (prisms, arches, cylinders, chamfered cubes), randomly stacked",
+    3: "everyday-like objects (mug, bottle, bowl, cans, boxes), not stacked",
+    4: "more varied objects (doll, snack box, ball, cone, ring, capsule) including a long smooth can",
+    5: "everyday-like objects, stacked",
+    6: "contact stress: seen blocks, at least half touching a neighbour side by side",
+}
+
+PICK_MIN_XY_M = np.array([0.35, -0.18])
+PICK_MAX_XY_M = np.array([0.60, 0.18])
+TABLE_POINT_M = np.array([0.50, -0.10, 0.0])  # centre of the slab's top face
+TABLE_SIZE_M = (0.90, 1.10, 0.03)  # x 0.05..0.95, y -0.65..0.45, thickness
+TILT_RANGE_RAD = (math.radians(0.2), math.radians(0.8))
+FIXTURE_XY_M = (0.85, 0.35)  # a post beyond the workspace box's max x (0.75)
+FIXTURE_SIZE_M = (0.06, 0.06, 0.25)
+BIN_XY_M = (0.25, -0.42)  # under the place pose, inside the configs' bin box
+BIN_HALF_SIZE_M, BIN_HEIGHT_M, BIN_WALL_M = 0.11, 0.06, 0.005
+
+SEEN_GAP_M = 0.046  # > 0.045: room for an 8 mm finger plus clearance between blocks
+UNSEEN_GAP_M = 0.03  # between objects standing on the table in scenarios 2–5
+TOUCH_GAP_RANGE_M = (0.0002, 0.0008)  # side-by-side contact gaps in scenario 6 (<= 1 mm)
+TOUCH_TOL_M = 0.001  # "touching" for the scenario statistics
+SUPPORT_TOL_M = 1e-5  # a stacked object's bottom must lie on its support within this
+_MAX_SCENE_ATTEMPTS = 60
+_MAX_POSE_TRIES = 200
+
+UNSEEN_BLOCK_KINDS = ("cylinder", "pillar", "triangular_prism", "arch", "chamfered_cube",
+                      "half_cylinder")
+EVERYDAY_KINDS = ("mug", "bottle", "bowl", "soda_can", "snack_box", "soap_bar")
+VARIED_KINDS = ("doll", "snack_box", "ball", "cone", "ring", "capsule", "mug")
+STACK_SUPPORT_KINDS = {2: ("cylinder", "arch", "chamfered_cube"),
+                       5: ("snack_box", "soap_bar", "soda_can")}
+STACK_TOP_KINDS = {2: ("cylinder", "triangular_prism", "arch", "chamfered_cube", "half_cylinder"),
+                   5: ("snack_box", "soap_bar", "mug", "bowl", "soda_can")}
+
+
+class ScenarioError(RuntimeError):
+    """No scene satisfying the scenario's constraints was found for this seed."""
+
+
+def _rz(yaw_rad: float, xyz=(0.0, 0.0, 0.0)) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", yaw_rad).as_matrix()
+    T[:3, 3] = xyz
+    return T
+
+
+def _pose_on_table(world: World, R_base_table: np.ndarray, x: float, y: float,
+                   yaw_rad: float) -> np.ndarray:
+    """T_base_obj of an object standing on the table top at base (x, y), yawed about the
+    table normal."""
+    T = _rz(yaw_rad)
+    T[:3, :3] = R_base_table @ T[:3, :3]
+    T[:3, 3] = (x, y, world.table_height_at(x, y))
+    return T
+
+
+@dataclass(frozen=True)
+class _Placed:
+    obj: SimObject
+    shape: Shape
+    footprint_xy: np.ndarray  # convex hull of the xy projection, base frame
+
+
+@dataclass
+class _Layout:
+    """Places shapes on the tilted table one by one, keeping xy footprint clearances (the
+    room vertically descending fingers need) as it goes."""
+
+    R_base_table: np.ndarray
+    world: World
+    rng: np.random.Generator
+    placed: list[_Placed] = field(default_factory=list)
+
+    def _candidate(self, shape: Shape, T_base_obj: np.ndarray) -> SimObject:
+        return SimObject(obj_id=len(self.placed), kind=shape.kind, seen=shape.seen,
+                         vertices_obj=shape.mesh.vertices, triangles=shape.mesh.triangles,
+                         T_base_obj=T_base_obj, slippery=shape.slippery)
+
+    def _accept(self, obj: SimObject, shape: Shape, min_gap_m: float,
+                near: tuple[SimObject, ...] = (), near_gap_m: float = 0.0) -> bool:
+        """Keep obj if it lies in the pick area, min_gap_m from every placed object except
+        those in `near` (its support or row mates), which need only near_gap_m."""
+        hull = footprint_xy(obj)
+        if np.any(hull < PICK_MIN_XY_M) or np.any(hull > PICK_MAX_XY_M):
+            return False
+        for other in self.placed:
+            gap = near_gap_m if any(other.obj is o for o in near) else min_gap_m
+            if gap > 0.0 and convex_polygon_distance(hull, other.footprint_xy) < gap:
+                return False
+        self.placed.append(_Placed(obj, shape, hull))
+        return True
+
+    def on_table(self, shape: Shape, min_gap_m: float) -> SimObject | None:
+        r = shape.footprint_radius_m
+        lo, hi = PICK_MIN_XY_M + 0.5 * r, PICK_MAX_XY_M - 0.5 * r
+        for _ in range(_MAX_POSE_TRIES):
+            x, y = self.rng.uniform(lo, hi)
+            yaw = self.rng.uniform(-np.pi, np.pi)
+            obj = self._candidate(shape, _pose_on_table(self.world, self.R_base_table, x, y, yaw))
+            if self._accept(obj, shape, min_gap_m):
+                return obj
+        return None
+
+    def on_top(self, shape: Shape, support: SimObject, support_shape: Shape,
+               min_gap_m: float) -> SimObject | None:
+        """Stand `shape` on the flat top of `support`, its origin (footprint centre) over
+        the inner half of that face so it rests stably."""
+        hx, hy = support_shape.support_half_extents_m
+        for _ in range(_MAX_POSE_TRIES // 4):
+            dx, dy = self.rng.uniform(-0.5, 0.5, 2) * (hx, hy)
+            T_support_obj = _rz(self.rng.uniform(-np.pi, np.pi), (dx, dy, support_shape.height_m))
+            obj = self._candidate(shape, support.T_base_obj @ T_support_obj)
+            if self._accept(obj, shape, min_gap_m, near=(support,)):
+                return obj
+        return None
+
+    def beside(self, shape: Shape, neighbour: SimObject, neighbour_shape: Shape,
+               row: tuple[SimObject, ...], min_gap_m: float) -> SimObject | None:
+        """Put a block next to `neighbour` with the same yaw, a face against one of its
+        side faces (gap in TOUCH_GAP_RANGE_M), partly offset along that face. Blocks of the
+        same `row` (neighbour included) may be that close; all others need min_gap_m."""
+        half_n = np.abs(neighbour_shape.mesh.vertices[:, :2]).max(0)
+        half_s = np.abs(shape.mesh.vertices[:, :2]).max(0)
+        for _ in range(_MAX_POSE_TRIES // 4):
+            axis = int(self.rng.integers(2))
+            side = self.rng.choice([-1.0, 1.0])
+            offset = np.zeros(3)
+            offset[axis] = side * (half_n[axis] + half_s[axis] + self.rng.uniform(*TOUCH_GAP_RANGE_M))
+            offset[1 - axis] = self.rng.uniform(-0.3, 0.3) * min(half_n[1 - axis], half_s[1 - axis])
+            obj = self._candidate(shape, neighbour.T_base_obj @ _rz(0.0, offset))
+            if self._accept(obj, shape, min_gap_m, near=row, near_gap_m=TOUCH_GAP_RANGE_M[0] / 2):
+                return obj
+        return None
+
+
+def _table_rotation(rng: np.random.Generator) -> np.ndarray:
+    """R_base_table: a tilt of 0.2°–0.8° about a random horizontal axis."""
+    tilt = rng.uniform(*TILT_RANGE_RAD)
+    azimuth = rng.uniform(-np.pi, np.pi)
+    axis = np.array([-np.sin(azimuth), np.cos(azimuth), 0.0])
+    return Rotation.from_rotvec(tilt * axis).as_matrix()
+
+
+def _static_structure(world: World, R_base_table: np.ndarray) -> list[SimObject]:
+    slab = shapes.box_mesh(*TABLE_SIZE_M).transformed(_rz(0.0, (0.0, 0.0, -TABLE_SIZE_M[2])))
+    bin_mesh = shapes.place_bin(BIN_HALF_SIZE_M, BIN_HEIGHT_M, BIN_WALL_M)
+    items = [
+        ("table", slab, TABLE_POINT_M[:2], (150, 130, 110)),
+        ("fixture_post", shapes.box_mesh(*FIXTURE_SIZE_M), FIXTURE_XY_M, (70, 70, 75)),
+        ("place_bin", bin_mesh, BIN_XY_M, (60, 90, 160)),
+    ]
+    return [SimObject(obj_id=-(i + 1), kind=kind, seen=False, vertices_obj=mesh.vertices,
+                      triangles=mesh.triangles, color_rgb=rgb,
+                      T_base_obj=_pose_on_table(world, R_base_table, x, y, 0.0))
+            for i, (kind, mesh, (x, y), rgb) in enumerate(items)]
+
+
+# ---------------------------------------------------------------- scenario builders
+def _spread(layout: _Layout, kinds: list[str], min_gap_m: float) -> bool:
+    """Place kinds on the table, largest footprint first (they are hardest to fit)."""
+    for s in sorted((make_shape(k) for k in kinds), key=lambda s: -s.footprint_radius_m):
+        if layout.on_table(s, min_gap_m) is None:
+            return False
+    return True
+
+
+def _seen_apart(layout: _Layout) -> bool:
+    n = int(layout.rng.integers(5, 8))
+    return _spread(layout, list(layout.rng.choice(list(shapes.SEEN_BLOCK_SIZES_M), n)), SEEN_GAP_M)
+
+
+def _everyday(layout: _Layout) -> bool:
+    n = int(layout.rng.integers(4, 7))
+    return _spread(layout, list(layout.rng.choice(EVERYDAY_KINDS, n, replace=False)), UNSEEN_GAP_M)
+
+
+def _varied(layout: _Layout) -> bool:
+    n = int(layout.rng.integers(5, 8))
+    others = list(layout.rng.choice(VARIED_KINDS, n - 1, replace=False))
+    return _spread(layout, ["long_can", *others], UNSEEN_GAP_M)
+
+
+def _stacked(layout: _Layout, scenario: int, pool: tuple[str, ...]) -> bool:
+    """Ground objects (some able to carry others) plus stacked ones: enough stacks that at
+    least 30 % of the objects rest on or carry another, sometimes a three-high tower."""
+    rng = layout.rng
+    n = int(rng.integers(5, 8))
+    n_top = math.ceil(0.3 * n / 2) + int(rng.integers(0, 2))
+    supports = list(rng.choice(STACK_SUPPORT_KINDS[scenario], n_top))
+    ground = supports + list(rng.choice(pool, n - 2 * n_top))
+    if not _spread(layout, ground, UNSEEN_GAP_M):
+        return False
+    carriers = [(p.obj, p.shape) for p in layout.placed if p.shape.support_half_extents_m is not None]
+    rng.shuffle(carriers)
+    for _ in range(n_top):
+        if not carriers:
+            return False
+        support, support_shape = carriers.pop()
+        top = make_shape(str(rng.choice(STACK_TOP_KINDS[scenario])))
+        obj = layout.on_top(top, support, support_shape, UNSEEN_GAP_M / 2)
+        if obj is None:
+            return False
+        if top.support_half_extents_m is not None and rng.random() < 0.3:
+            carriers.append((obj, top))  # may become the middle of a tower
+    return True
+
+
+def _seen_touching(layout: _Layout) -> bool:
+    """Two or three rows of 2–3 blocks in side-by-side contact, plus loose blocks."""
+    rng = layout.rng
+    n = int(rng.integers(6, 9))
+    rows = [int(rng.integers(2, 4)) for _ in range(int(rng.integers(2, 4)))]
+    while sum(rows) > n:
+        rows.pop()
+    kinds = list(rng.choice(list(shapes.SEEN_BLOCK_SIZES_M), n))
+    for length in rows:
+        prev_shape = make_shape(kinds.pop())
+        prev = layout.on_table(prev_shape, SEEN_GAP_M)
+        row: tuple[SimObject, ...] = ()
+        for _ in range(length - 1):
+            if prev is None:
+                return False
+            row += (prev,)
+            shape = make_shape(kinds.pop())
+            prev, prev_shape = layout.beside(shape, prev, prev_shape, row, SEEN_GAP_M), shape
+        if prev is None:
+            return False
+    return _spread(layout, kinds, SEEN_GAP_M)
+
+
+def _build(scenario: int, layout: _Layout) -> bool:
+    if scenario == 1:
+        return _seen_apart(layout)
+    if scenario == 2:
+        return _stacked(layout, 2, UNSEEN_BLOCK_KINDS)
+    if scenario == 3:
+        return _everyday(layout)
+    if scenario == 4:
+        return _varied(layout)
+    if scenario == 5:
+        return _stacked(layout, 5, EVERYDAY_KINDS)
+    return _seen_touching(layout)
+
+
+def _meets_targets(scenario: int, world: World) -> bool:
+    if scenario in (2, 5):
+        return stacked_or_touching_fraction(world) >= 0.3
+    if scenario == 6:
+        return stacked_or_touching_fraction(world) >= 0.5
+    return True
+
+
+def _distinct_colours(n: int, rng: np.random.Generator) -> list[tuple[int, int, int]]:
+    """n evenly spaced hues from a random start: saturated, pairwise distinct."""
+    h0 = rng.random()
+    return [tuple(int(round(255 * c)) for c in colorsys.hsv_to_rgb((h0 + i / n) % 1.0, 0.75, 0.9))
+            for i in range(n)]
+
+
+def make_world(scenario: int, seed: int) -> World:
+    """The scene of `scenario` (see SCENARIOS) for `seed`; identical for identical inputs."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario}; expected one of {sorted(SCENARIOS)}")
+    rng = np.random.default_rng([seed, scenario])
+    R_base_table = _table_rotation(rng)
+    world = World(table_normal=R_base_table[:, 2].copy(), table_point=TABLE_POINT_M.copy(),
+                  seed=seed, scenario=scenario)
+    world.static = _static_structure(world, R_base_table)
+    for _ in range(_MAX_SCENE_ATTEMPTS):
+        layout = _Layout(R_base_table, world, rng)
+        if not _build(scenario, layout):
+            continue
+        world.objects = [p.obj for p in layout.placed]
+        if _meets_targets(scenario, world):
+            for obj, rgb in zip(world.objects, _distinct_colours(len(world.objects), rng)):
+                obj.color_rgb = rgb
+            world.touch()
+            return world
+    raise ScenarioError(f"scenario {scenario}, seed {seed}: no valid scene "
+                        f"after {_MAX_SCENE_ATTEMPTS} attempts")
+
+
+# ---------------------------------------------------------------- scene statistics and checks
+def stacked_or_touching_fraction(world: World, tol_m: float = TOUCH_TOL_M) -> float:
+    """Fraction of the objects on the table that rest on, carry or touch another one."""
+    objs = world.objects_on_table()
+    if not objs:
+        return 0.0
+    touching = set()
+    for i, a in enumerate(objs):
+        for b in objs[i + 1:]:
+            if objects_touching(a, b, tol_m):
+                touching.update((a.obj_id, b.obj_id))
+    return len(touching) / len(objs)
+
+
+def _heights_above_table(world: World, obj: SimObject) -> np.ndarray:
+    return (obj.vertices_base() - world.table_point) @ world.table_normal
+
+
+def physical_problems(world: World) -> list[str]:
+    """What is physically wrong with the objects on the table (empty when nothing):
+    tilted off the table normal, sinking into the table, floating, or interpenetrating
+    each other or the static structure (the table itself is checked as a plane)."""
+    problems = []
+    objs = world.objects_on_table()
+    heights = {o.obj_id: _heights_above_table(world, o) for o in objs}
+    for o in objs:
+        if not np.allclose(o.T_base_obj[:3, 2], world.table_normal, atol=1e-9):
+            problems.append(f"object {o.obj_id} ({o.kind}) is not upright on the table")
+        bottom = heights[o.obj_id].min()
+        if bottom < -SUPPORT_TOL_M:
+            problems.append(f"object {o.obj_id} ({o.kind}) sinks {-bottom:.2e} m into the table")
+        elif bottom > SUPPORT_TOL_M and not any(
+                abs(heights[s.obj_id].max() - bottom) < SUPPORT_TOL_M
+                and objects_touching(o, s, SUPPORT_TOL_M) for s in objs if s is not o):
+            problems.append(f"object {o.obj_id} ({o.kind}) floats {bottom:.2e} m above the table")
+    others = objs + [s for s in world.static if s.kind != "table"]
+    for i, a in enumerate(objs):
+        for b in others[i + 1:]:
+            depth = interpenetration_depth(a, b)
+            if depth > PENETRATION_TOL_M:
+                problems.append(f"objects {a.obj_id} ({a.kind}) and {b.obj_id} ({b.kind}) "
+                                f"interpenetrate by {depth:.2e} m")
+    return problems
