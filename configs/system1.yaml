@@ -14,7 +14,7 @@ camera:
   # Hand-eye calibration (paper eq. 3): p_base = R @ p_cam + T.
   T_base_cam:
     R: [[0.014035, -0.999878, 0.006834], [-0.999847, -0.013962, 0.010568], [-0.010472, -0.006981, -0.999921]]
-    T: [0.475, 0.0, 0.80]
+    T: [0.50, 0.0, 1.00]
 gripper:
   model: dh_ag95
   driver: dh_modbus

@@ -89,3 +89,7 @@ class GraspCandidate:
 class Detector(Protocol):
     def detect(self, cloud: PointCloud, workspace_min_m: np.ndarray,
                workspace_max_m: np.ndarray) -> list[Instance]: ...
+
+    def table_plane(self) -> TablePlane:
+        """The table plane found by the latest detect() (grasp height, eq. 5's H_m)."""
+        ...

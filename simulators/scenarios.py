@@ -32,10 +32,10 @@ SCENARIOS: dict[int, str] = {
 
 PICK_MIN_XY_M = np.array([0.35, -0.18])
 PICK_MAX_XY_M = np.array([0.60, 0.18])
-TABLE_POINT_M = np.array([0.50, -0.10, 0.0])  # centre of the slab's top face
-TABLE_SIZE_M = (0.90, 1.10, 0.03)  # x 0.05..0.95, y -0.65..0.45, thickness
+TABLE_POINT_M = np.array([0.44, -0.10, 0.0])  # centre of the slab's top face
+TABLE_SIZE_M = (0.78, 1.10, 0.03)  # x 0.05..0.83, y -0.65..0.45, thickness: both cameras see its far edge
 TILT_RANGE_RAD = (math.radians(0.2), math.radians(0.8))
-FIXTURE_XY_M = (0.85, 0.35)  # a post beyond the workspace box's max x (0.75)
+FIXTURE_XY_M = (0.80, 0.30)  # a post beyond the workspace box's max x (0.75), in both views
 FIXTURE_SIZE_M = (0.06, 0.06, 0.25)
 BIN_XY_M = (0.25, -0.42)  # under the place pose, inside the configs' bin box
 BIN_HALF_SIZE_M, BIN_HEIGHT_M, BIN_WALL_M = 0.11, 0.06, 0.005

@@ -234,7 +234,7 @@ def test_table_is_tilted_and_static_structure_is_placed(seed):
     assert np.all(bin_v >= bin_min) and np.all(bin_v <= bin_max)
     assert bin_v[:, 1].max() < scenarios.PICK_MIN_XY_M[1]
     slab = static["table"].vertices_base()
-    assert slab[:, 0].min() < 0.1 and slab[:, 0].max() > 0.9 and slab[:, 1].min() < -0.6
+    assert slab[:, 0].min() < 0.1 and slab[:, 0].max() > 0.8 and slab[:, 1].min() < -0.6
     top = slab[_heights_above_table(w, static["table"]) > -1e-9]
     assert len(top) == 4  # the slab's top face is the tilted table plane
 

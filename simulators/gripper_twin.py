@@ -1,0 +1,208 @@
+"""Parallel-jaw gripper twin: decides from geometry whether closing the jaws catches an object.
+
+Frames: at the TCP (middle of the finger pads) tool z points away from the flange (down
+for a top-down grasp) and the jaws close along tool x. Each pad is a box
+finger_thickness_m (x) × finger_width_m (y) × finger_depth_m (z) centred at tool z = 0,
+its inner face at x = ±opening/2.
+
+Grasp outcome (`judge_grasp`), checked on seeded surface samples of every object on the
+table (simulators.geometry.surface_samples, ~2 mm spacing):
+  * the fingertips must be above the table plane;
+  * the pads' path down (their box extended SWEEP_HEIGHT_M up along tool −z) must not
+    meet any object, the target included (a target wider than the opening is reported
+    as too wide);
+  * exactly one object must lie between the pads, its extent across the jaws within the
+    pad slab (|y| ≤ width/2, |z| ≤ depth/2) between spec.min_width_m and the opening;
+  * its surface centroid must be near the TCP: across the jaws within CENTRE_TOLERANCE of
+    its width, along the jaws within half the pad width (else it twists out);
+  * slippery objects (the long can) slide out as soon as the jaws squeeze: the twin
+    reports caught=False at close and leaves the object where it was.
+`last_reason` says why a grasp missed (the cell logs it).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from hal.base import GripResult, Gripper
+from hal.errors import DeviceTimeout
+from hal.registry import register
+from hal.specs import GripperSpec
+from simulators.context import SimContext
+from simulators.geometry import TriMesh, surface_samples
+from simulators.world import SimObject, World
+
+SWEEP_HEIGHT_M = 0.30  # length of the pads' approach path that must be free of objects
+CENTRE_TOLERANCE = 0.30  # centroid offset across the jaws, as a fraction of the width
+
+
+@dataclass(frozen=True)
+class GraspVerdict:
+    obj_id: int | None  # the caught object, None for a miss
+    width_m: float  # jaw opening after closing (0 when nothing is held)
+    reason: str
+
+
+def surface_centroid(obj: SimObject) -> np.ndarray:
+    """Area-weighted mean of the triangle centroids, base frame (independent of how
+    finely the mesh is tessellated)."""
+    v = obj.vertices_base()
+    a, b, c = (v[obj.triangles[:, k]] for k in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    return (area[:, None] * (a + b + c) / 3.0).sum(axis=0) / area.sum()
+
+
+def _samples_tcp(obj: SimObject, T_base_tcp: np.ndarray) -> np.ndarray:
+    p_base = surface_samples(TriMesh(obj.vertices_base(), obj.triangles))
+    return (p_base - T_base_tcp[:3, 3]) @ T_base_tcp[:3, :3]
+
+
+def judge_grasp(T_base_tcp: np.ndarray, opening_m: float, spec: GripperSpec,
+                world: World) -> GraspVerdict:
+    """What closing the jaws from `opening_m` at `T_base_tcp` catches (module docstring)."""
+    half_o, th = 0.5 * opening_m, spec.finger_thickness_m
+    half_w, half_d = 0.5 * spec.finger_width_m, 0.5 * spec.finger_depth_m
+    R, t = T_base_tcp[:3, :3], T_base_tcp[:3, 3]
+
+    tips_tcp = np.array([[sx * x, sy * half_w, half_d] for sx in (-1, 1)
+                         for x in (half_o, half_o + th) for sy in (-1, 1)])
+    tips_base = tips_tcp @ R.T + t
+    if any(z < world.table_height_at(x, y) for x, y, z in tips_base):
+        return GraspVerdict(None, 0.0, "finger below the table")
+
+    between, hit, widths = [], [], {}
+    for obj in world.objects_on_table():
+        q = _samples_tcp(obj, T_base_tcp)
+        ax = np.abs(q[:, 0])
+        in_slab = (np.abs(q[:, 1]) <= half_w) & (np.abs(q[:, 2]) <= half_d)
+        in_path = ((ax > half_o) & (ax < half_o + th) & (np.abs(q[:, 1]) <= half_w)
+                   & (q[:, 2] <= half_d) & (q[:, 2] >= -half_d - SWEEP_HEIGHT_M))
+        if np.any(in_slab & (ax <= half_o)):
+            between.append(obj)
+            widths[obj.obj_id] = float(np.ptp(q[in_slab, 0]))
+        if np.any(in_path):
+            hit.append(obj)
+
+    for obj in between:
+        if widths[obj.obj_id] > opening_m:
+            return GraspVerdict(None, 0.0, f"object {obj.obj_id} is {widths[obj.obj_id]:.3f} m "
+                                           f"across the jaws, opening {opening_m:.3f} m")
+    if hit:
+        return GraspVerdict(None, 0.0, f"finger hits object {hit[0].obj_id}")
+    if not between:
+        return GraspVerdict(None, 0.0, "no object between the jaws")
+    if len(between) > 1:
+        ids = ", ".join(str(o.obj_id) for o in between)
+        return GraspVerdict(None, 0.0, f"objects {ids} are all between the jaws")
+
+    obj = between[0]
+    width = widths[obj.obj_id]
+    if width < spec.min_width_m:
+        return GraspVerdict(None, 0.0, f"object {obj.obj_id} is only {width:.4f} m across the "
+                                       f"jaws (min {spec.min_width_m:.4f} m)")
+    c_tcp = (surface_centroid(obj) - t) @ R
+    if abs(c_tcp[0]) > CENTRE_TOLERANCE * width:
+        return GraspVerdict(None, 0.0, f"object {obj.obj_id} is off-centre: centroid "
+                                       f"{c_tcp[0]:+.3f} m across the jaws (max "
+                                       f"{CENTRE_TOLERANCE * width:.3f} m)")
+    if abs(c_tcp[1]) > half_w:
+        return GraspVerdict(None, 0.0, f"object {obj.obj_id} is off-centre: centroid "
+                                       f"{c_tcp[1]:+.3f} m along the jaws (max {half_w:.3f} m)")
+    if obj.slippery:
+        return GraspVerdict(None, 0.0, f"object {obj.obj_id} is slippery and slid out of the "
+                                       "jaws")
+    return GraspVerdict(obj.obj_id, width, f"caught object {obj.obj_id}, {width:.3f} m wide")
+
+
+@register("gripper", "sim")
+class SimGripper(Gripper):
+    """Gripper twin on a SimContext. `options` are the real driver's options (serial port,
+    Modbus unit); the twin has no use for them."""
+
+    def __init__(self, spec: GripperSpec, options: dict, sim: SimContext) -> None:
+        super().__init__()
+        self.spec = spec
+        self.options = dict(options)
+        self.sim = sim
+        self._opening_m = spec.max_opening_m
+        self.last_reason = ""
+
+    @property
+    def max_opening_m(self) -> float:
+        return self.spec.max_opening_m
+
+    def _connect(self, timeout_s: float) -> None:
+        """Nothing to open: the twin lives in the same process as the SimContext."""
+
+    def _close(self) -> None:
+        """Nothing to release."""
+
+    def width_m(self) -> float:
+        self._require_connected()
+        return self._opening_m
+
+    def open(self, timeout_s: float = 3.0) -> None:
+        """Open fully; a held object is placed when its centroid is inside the place bin
+        region, otherwise it drops straight down onto the table."""
+        self._require_connected()
+        self._travel(timeout_s)
+        with self.sim.lock:
+            if self.sim.held_obj_id is not None:
+                self._release(self.sim.world.get(self.sim.held_obj_id))
+            self._opening_m = self.spec.max_opening_m
+
+    def close_jaws(self, timeout_s: float = 3.0) -> GripResult:
+        self._require_connected()
+        self._travel(timeout_s)
+        with self.sim.lock:
+            if self.sim.held_obj_id is not None:  # already closed on it: nothing changes
+                return GripResult(caught=True, width_m=self._opening_m)
+            verdict = judge_grasp(self.sim.T_base_tcp, self._opening_m, self.spec,
+                                  self.sim.world)
+            self.last_reason = verdict.reason
+            self._opening_m = verdict.width_m
+            if verdict.obj_id is None:
+                return GripResult(caught=False, width_m=0.0)
+            obj = self.sim.world.get(verdict.obj_id)
+            self.sim.held_obj_id = obj.obj_id
+            self.sim.T_tcp_held = np.linalg.inv(self.sim.T_base_tcp) @ obj.T_base_obj
+            obj.on_table = False  # the camera twin renders it as the held object
+            self.sim.world.touch()
+            return GripResult(caught=True, width_m=verdict.width_m)
+
+    def _travel(self, timeout_s: float) -> None:
+        """Jaw travel takes close_time_s of simulated time, close_time_s / speed_factor of
+        wall time; raises DeviceTimeout (after waiting timeout_s) when that is longer."""
+        wall_s = 0.0 if math.isinf(self.sim.speed_factor) else (
+            self.spec.close_time_s / self.sim.speed_factor)
+        if wall_s > timeout_s:
+            time.sleep(max(timeout_s, 0.0))
+            self.sim.advance(max(timeout_s, 0.0) * self.sim.speed_factor)
+            raise DeviceTimeout(f"jaws need {wall_s:.3f} s to travel, timeout {timeout_s:.3f} s")
+        time.sleep(wall_s)
+        self.sim.advance(self.spec.close_time_s)
+
+    def _release(self, obj: SimObject) -> None:
+        sim = self.sim
+        sim.held_obj_id, sim.T_tcp_held = None, None
+        c = surface_centroid(obj)
+        in_bin = (sim.place_region_min_m is not None and sim.place_region_max_m is not None
+                  and bool(np.all((c >= sim.place_region_min_m) & (c <= sim.place_region_max_m))))
+        if in_bin:
+            sim.objects_placed += 1
+            self.last_reason = f"placed object {obj.obj_id} in the bin"
+        else:
+            # Straight down until the lowest vertex touches the table; objects below are
+            # ignored (a release outside the bin only happens after a failed place).
+            v = obj.vertices_base()
+            gap = min(z - sim.world.table_height_at(x, y) for x, y, z in v)
+            T = obj.T_base_obj.copy()
+            T[2, 3] -= gap
+            obj.T_base_obj = T
+            obj.on_table = True
+            self.last_reason = f"dropped object {obj.obj_id} onto the table"
+        sim.world.touch()
