@@ -204,6 +204,7 @@ class SystemFile(Strict):
     camera: CameraRef
     gripper: DeviceRef
     workspace: BoxCfg
+    pick_area: BoxCfg
     place: PlaceCfg
     perception: PerceptionCfg = PerceptionCfg()
     motion: MotionCfg = MotionCfg()
@@ -211,10 +212,12 @@ class SystemFile(Strict):
     sim: SimCfg = SimCfg()
 
     @model_validator(mode="after")
-    def _place_in_workspace(self):
-        p, w = self.place.xyz, self.workspace
+    def _inside_workspace(self):
+        p, w, a = self.place.xyz, self.workspace, self.pick_area
         if not all(lo <= v <= hi for v, lo, hi in zip(p, w.min, w.max)):
             raise ValueError(f"place.xyz {p} lies outside the workspace box {w.min}..{w.max}")
+        if not all(wl <= al and ah <= wh for al, ah, wl, wh in zip(a.min, a.max, w.min, w.max)):
+            raise ValueError(f"pick_area {a.min}..{a.max} must lie inside the workspace box {w.min}..{w.max}")
         return self
 
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from cell.config import SystemConfig
 from cell.machine import State, attach_machine
-from cell.wiring import Devices, T_base_cam_of, workspace_of
+from cell.wiring import Devices, T_base_cam_of, pick_area_of
 from hal.base import Frame
 from hal.errors import DeviceError
 from motion.errors import MotionError
@@ -84,7 +84,7 @@ class CellController:
         self.dev = devices
         self.detector = detector
         self.on_cycle = on_cycle
-        self.workspace = workspace_of(cfg)
+        self.pick_area = pick_area_of(cfg)
         self.T_base_cam = T_base_cam_of(cfg)
         self.limits = devices.model.spec.limits
         self.paused_from: State | None = None
@@ -241,7 +241,7 @@ class CellController:
         t0 = time.perf_counter()
         f = self.frame
         self.cloud = frame_to_cloud(f.depth_m, f.K, self.T_base_cam, f.color)
-        self.instances = self.detector.detect(self.cloud, self.workspace.min_m, self.workspace.max_m)
+        self.instances = self.detector.detect(self.cloud, self.pick_area.min_m, self.pick_area.max_m)
         self.rec.perception_ms = round((time.perf_counter() - t0) * 1e3, 2)
         self.rec.n_instances = len(self.instances)
         self.rec.scores = [round(float(i.score), 4) for i in self.instances]
@@ -259,7 +259,8 @@ class CellController:
             pts = self.cloud.p_base[inst.point_idx]
             try:
                 grasp = grasp_pose(pts, inst.center_base, self.detector.table_plane(),
-                                   max_opening_m=g.max_opening_m, finger_depth_m=g.finger_depth_m)
+                                   max_opening_m=g.max_opening_m, finger_depth_m=g.finger_depth_m,
+                                   instance_id=inst.instance_id)
                 self.approach_plan = self._plan_approach(grasp)
             except (PerceptionError, MotionError) as exc:
                 self._record_failure(inst.center_base, str(exc), give_up_now=True)

@@ -44,9 +44,16 @@ def T_base_cam_of(cfg: SystemConfig) -> np.ndarray:
     return T
 
 
+def _box(b) -> WorkspaceBox:
+    return WorkspaceBox(np.asarray(b.min, dtype=float), np.asarray(b.max, dtype=float))
+
+
 def workspace_of(cfg: SystemConfig) -> WorkspaceBox:
-    w = cfg.system.workspace
-    return WorkspaceBox(np.asarray(w.min, dtype=float), np.asarray(w.max, dtype=float))
+    return _box(cfg.system.workspace)
+
+
+def pick_area_of(cfg: SystemConfig) -> WorkspaceBox:
+    return _box(cfg.system.pick_area)
 
 
 def camera_spec_of(cfg: SystemConfig) -> CameraSpec:
@@ -84,14 +91,13 @@ def build_devices(cfg: SystemConfig, *, sim: bool, scenario: int, seed: int,
                              place_region_max_m=np.asarray(place.bin_max, dtype=float))
     s = cfg.system
 
-    def make(kind: str, ref, **kwargs):
+    def make(kind: str, ref, model_file, **kwargs):
         cls = registry.driver_class(kind, "sim" if sim else ref.driver)
-        options = {**getattr(cfg, kind).driver_defaults, **ref.options}
-        return cls(options=options, sim=sim_ctx, **kwargs)
+        return cls(options={**model_file.driver_defaults, **ref.options}, sim=sim_ctx, **kwargs)
 
-    arm = make("arm", s.robot, model=model, safety=safety)
-    gripper = make("gripper", s.gripper, spec=gripper_spec_of(cfg))
-    camera = make("camera", s.camera, spec=camera_spec_of(cfg), T_base_cam=T_base_cam_of(cfg))
+    arm = make("arm", s.robot, cfg.robot, model=model, safety=safety)
+    gripper = make("gripper", s.gripper, cfg.gripper, spec=gripper_spec_of(cfg))
+    camera = make("camera", s.camera, cfg.camera, spec=camera_spec_of(cfg), T_base_cam=T_base_cam_of(cfg))
     return Devices(camera, arm, gripper, model, safety, sim_ctx)
 
 

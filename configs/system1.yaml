@@ -22,6 +22,9 @@ gripper:
 workspace:  # every TCP target must stay inside this box (base frame)
   min: [0.15, -0.60, -0.01]
   max: [0.75, 0.40, 0.55]
+pick_area:  # where perception looks for objects (base frame); keeps the bin and fixtures out
+  min: [0.28, -0.26, -0.01]
+  max: [0.68, 0.26, 0.30]
 place:  # TCP position where a grasped object is released, and the bin it drops into
   xyz: [0.25, -0.42, 0.18]
   yaw_rad: 0.0

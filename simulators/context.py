@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -20,6 +21,8 @@ class SimContext:
     T_base_tcp: np.ndarray = field(default_factory=lambda: np.eye(4))
     held_obj_id: int | None = None
     T_tcp_held: np.ndarray | None = None  # pose of the held object in the TCP frame
+    slip_above_z_m: float | None = None  # a slippery held object slides out above this TCP z
+    on_slip: Callable[[], None] | None = None  # the gripper's release, called when it does
     place_region_min_m: np.ndarray | None = None  # released above this box = placed
     place_region_max_m: np.ndarray | None = None
     objects_placed: int = 0
@@ -37,3 +40,5 @@ class SimContext:
                 obj = self.world.get(self.held_obj_id)
                 obj.T_base_obj = self.T_base_tcp @ self.T_tcp_held
                 self.world.touch()
+                if self.slip_above_z_m is not None and self.T_base_tcp[2, 3] > self.slip_above_z_m:
+                    self.on_slip()

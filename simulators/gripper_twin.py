@@ -15,8 +15,9 @@ table (simulators.geometry.surface_samples, ~2 mm spacing):
     pad slab (|y| ≤ width/2, |z| ≤ depth/2) between spec.min_width_m and the opening;
   * its surface centroid must be near the TCP: across the jaws within CENTRE_TOLERANCE of
     its width, along the jaws within half the pad width (else it twists out);
-  * slippery objects (the long can) slide out as soon as the jaws squeeze: the twin
-    reports caught=False at close and leaves the object where it was.
+  * slippery objects (the long can) are caught, but slide out of the jaws once the
+    lift has carried them SLIP_LIFT_M up: they fall back onto the table and the jaws
+    shut, which the cell sees as a closed width after lifting.
 `last_reason` says why a grasp missed (the cell logs it).
 """
 
@@ -38,6 +39,7 @@ from simulators.world import SimObject, World
 
 SWEEP_HEIGHT_M = 0.30  # length of the pads' approach path that must be free of objects
 CENTRE_TOLERANCE = 0.30  # centroid offset across the jaws, as a fraction of the width
+SLIP_LIFT_M = 0.02  # a slippery object slides out once lifted this far
 
 
 @dataclass(frozen=True)
@@ -112,9 +114,6 @@ def judge_grasp(T_base_tcp: np.ndarray, opening_m: float, spec: GripperSpec,
     if abs(c_tcp[1]) > half_w:
         return GraspVerdict(None, 0.0, f"object {obj.obj_id} is off-centre: centroid "
                                        f"{c_tcp[1]:+.3f} m along the jaws (max {half_w:.3f} m)")
-    if obj.slippery:
-        return GraspVerdict(None, 0.0, f"object {obj.obj_id} is slippery and slid out of the "
-                                       "jaws")
     return GraspVerdict(obj.obj_id, width, f"caught object {obj.obj_id}, {width:.3f} m wide")
 
 
@@ -171,8 +170,19 @@ class SimGripper(Gripper):
             self.sim.held_obj_id = obj.obj_id
             self.sim.T_tcp_held = np.linalg.inv(self.sim.T_base_tcp) @ obj.T_base_obj
             obj.on_table = False  # the camera twin renders it as the held object
+            if obj.slippery:
+                self.sim.slip_above_z_m = float(self.sim.T_base_tcp[2, 3]) + SLIP_LIFT_M
+                self.sim.on_slip = self._slip
             self.sim.world.touch()
             return GripResult(caught=True, width_m=verdict.width_m)
+
+    def _slip(self) -> None:
+        """Called by the SimContext (lock held) when a slippery held object slides out."""
+        obj = self.sim.world.get(self.sim.held_obj_id)
+        self._release(obj)
+        self._opening_m = 0.0
+        self.last_reason = f"object {obj.obj_id} is slippery and slid out of the jaws while lifting"
+
 
     def _travel(self, timeout_s: float) -> None:
         """Jaw travel takes close_time_s of simulated time, close_time_s / speed_factor of
@@ -189,6 +199,7 @@ class SimGripper(Gripper):
     def _release(self, obj: SimObject) -> None:
         sim = self.sim
         sim.held_obj_id, sim.T_tcp_held = None, None
+        sim.slip_above_z_m, sim.on_slip = None, None
         c = surface_centroid(obj)
         in_bin = (sim.place_region_min_m is not None and sim.place_region_max_m is not None
                   and bool(np.all((c >= sim.place_region_min_m) & (c <= sim.place_region_max_m))))

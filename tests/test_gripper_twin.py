@@ -138,12 +138,18 @@ def test_closing_on_nothing():
     assert gripper.last_reason == "no object between the jaws"
 
 
-def test_slippery_object_slides_out():
+def test_slippery_object_is_caught_then_slides_out_while_lifting():
     can = make_box(1, 0.120, 0.040, 0.040, 0.40, 0.0, slippery=True)
     gripper, sim = make_gripper(can)
     sim.set_tcp(tcp_pose(0.40, 0.0, GRASP_Z, np.pi / 2))
-    assert not gripper.close_jaws().caught
-    assert "slippery" in gripper.last_reason and can.on_table and sim.held_obj_id is None
+    assert gripper.close_jaws().caught and sim.held_obj_id == 1
+    sim.set_tcp(tcp_pose(0.40, 0.0, GRASP_Z + 0.01, np.pi / 2))
+    assert sim.held_obj_id == 1 and gripper.width_m() > 0.03  # still held 1 cm up
+    sim.set_tcp(tcp_pose(0.40, 0.0, GRASP_Z + 0.03, np.pi / 2))
+    assert sim.held_obj_id is None and gripper.width_m() == 0.0
+    assert "slippery" in gripper.last_reason and can.on_table
+    bottom = can.vertices_base()[:, 2].min()
+    assert abs(bottom - sim.world.table_height_at(0.40, 0.0)) < 1e-6  # back on the table
 
 
 def _catch(gripper: SimGripper, sim: SimContext, x: float, y: float) -> None:
