@@ -1,0 +1,102 @@
+"""Full simulated cells for both systems, through the CLI and in process."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from cell.config import load_system
+from cell.runner import RunOptions, run_cell
+from cell.wiring import build_devices
+from hal.base import ArmState
+from tests.conftest import CONFIGS, REPO
+
+pytestmark = pytest.mark.integration
+SYSTEMS = ["system1.yaml", "system2.yaml"]
+
+
+def _run(name: str, scenario: int, seed: int, out, on_cycle=None, mutate=None, max_cycles=40):
+    cfg = load_system(CONFIGS / name)
+    devices = build_devices(cfg, sim=True, scenario=scenario, seed=seed, speed_factor=math.inf)
+    if mutate is not None:
+        mutate(devices)
+    opts = RunOptions(sim=True, scenario=scenario, seed=seed, max_cycles=max_cycles, speed_factor=math.inf)
+    return run_cell(cfg, devices, opts, out, on_cycle=on_cycle), devices
+
+
+@pytest.mark.parametrize("name", SYSTEMS)
+def test_cli_clears_scenario_1(name, tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "cell.cli", "run", "--config", str(CONFIGS / name), "--sim",
+                           "--scenario", "1", "--seed", "0", "--speed", "inf", "--out", str(out)],
+                          capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["end_state"] == "done"
+    assert report["objects_picked"] == report["objects_total"] >= 5
+    assert report["attempts"] == report["objects_picked"] and report["grasp_success_rate"] == 1.0
+    for key in ("system", "scenario", "seed", "wall_s", "sim_s", "perception_ms", "planning_ms"):
+        assert key in report
+    assert report["sim_s"] > 0 and len(report["perception_ms"]) == report["cycles"]
+    cycles = [json.loads(line) for line in (out / "cycles.jsonl").read_text().splitlines()]
+    assert [c["cycle"] for c in cycles] == list(range(1, report["cycles"] + 1))
+    assert sum(c["outcome"] == "placed" for c in cycles) == report["objects_picked"]
+    assert cycles[-1]["outcome"] == "done"
+    assert len(list(out.glob("cycle_*.png"))) == report["cycles"]
+    log = (out / "cell.log").read_text()
+    for step in ("capturing -> detecting", "grasping -> lifting", "placing -> retreating", "selecting -> done"):
+        assert step in log
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("scenario", [2, 3, 4, 5, 6])
+@pytest.mark.parametrize("name", SYSTEMS)
+def test_harder_scenarios_run_to_the_end(name, scenario, tmp_path):
+    report, devices = _run(name, scenario, 0, tmp_path)
+    assert report["end_state"] == "done", report["end_reason"]
+    # the cell's count agrees with the world: what it says it placed is in the bin
+    assert report["objects_picked"] == devices.sim.objects_placed
+    assert report["attempts"] >= report["objects_picked"]
+    assert len(devices.sim.world.objects_on_table()) == report["objects_total"] - report["objects_picked"]
+
+
+def test_ungraspable_spot_is_given_up_after_the_configured_attempts(tmp_path):
+    """A slippery object (it slides out on every lift) must not loop the cell forever."""
+
+    def make_all_slippery(devices):
+        for obj in devices.sim.world.objects:
+            obj.slippery = True
+
+    report, devices = _run("system1.yaml", 1, 0, tmp_path, mutate=make_all_slippery)
+    n = report["objects_total"]
+    limit = load_system(CONFIGS / "system1.yaml").system.cell.max_attempts_per_spot
+    assert report["end_state"] == "done" and report["objects_picked"] == 0
+    assert len(report["given_up_spots"]) == n and report["attempts"] == n * limit
+    assert "gave up" in report["end_reason"]
+
+
+def test_arm_fault_stops_the_cell_in_fault(tmp_path):
+    def fault_after_first_cycle(rec, ctl):
+        if rec.cycle == 1:
+            ctl.dev.arm.inject_fault(4711, "joint 3 overcurrent")
+
+    report, devices = _run("system2.yaml", 1, 0, tmp_path, on_cycle=fault_after_first_cycle)
+    assert report["end_state"] == "fault"
+    assert "4711" in report["end_reason"] and report["objects_picked"] == 1
+    assert devices.arm.get_status().state is ArmState.FAULT
+
+
+def test_max_cycles_bounds_a_run(tmp_path):
+    report, _ = _run("system1.yaml", 1, 0, tmp_path, max_cycles=2)
+    assert report["end_state"] == "max_cycles" and report["cycles"] == 2 and report["objects_picked"] == 2
+
+
+def test_run_without_sim_names_the_missing_driver(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "cell.cli", "run", "--config", str(CONFIGS / "system1.yaml"),
+                           "--out", str(tmp_path)], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert proc.returncode == 2
+    assert "no arm driver named 'elite'" in proc.stderr and "Traceback" not in proc.stderr
