@@ -78,6 +78,17 @@ def cmd_run(args) -> int:
     return EXIT_OK if report["end_state"] in ("done", "max_cycles") else EXIT_FAILED
 
 
+def cmd_bench(args) -> int:
+    for path in args.config:
+        _, err = _load(path)
+        if err is not None:
+            print(f"{path}: invalid configuration; run `cell validate --config {path}`", file=sys.stderr)
+            return EXIT_CONFIG
+    from cell.bench import main_bench
+
+    return main_bench(args)
+
+
 def cmd_scenarios(args) -> int:
     from simulators.scenarios import SCENARIOS
 
@@ -103,6 +114,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--speed", type=float, help="simulated seconds per wall second (inf: no waiting)")
     r.add_argument("--out", help="output folder (default runs/<config>-scenario<N>-seed<S>)")
     r.set_defaults(func=cmd_run)
+
+    b = sub.add_parser("bench", help="benchmarks that print JSON")
+    bsub = b.add_subparsers(dest="bench", required=True)
+    bs = bsub.add_parser("sim", help="simulated cells over systems x scenarios x seeds")
+    bs.add_argument("--config", nargs="+", default=["configs/system1.yaml", "configs/system2.yaml"])
+    bs.add_argument("--scenarios", default="1-6", help="e.g. 1-6 or 1,3")
+    bs.add_argument("--seeds", default="0-2", help="e.g. 0-4")
+    bs.add_argument("--speed", type=float, default=float("inf"), help="speed factor (default inf)")
+    bs.add_argument("--compact", action="store_true", help="one-line JSON")
+    bs.set_defaults(func=cmd_bench)
 
     sc = sub.add_parser("scenarios", help="list the simulated scenarios")
     sc.set_defaults(func=cmd_scenarios)

@@ -175,6 +175,7 @@ class CellController:
         if rec is None:
             return
         rec.wall_s = round(time.perf_counter() - rec.wall_start_s, 4)
+        rec.planning_ms = round(rec.planning_ms, 2)
         if rec.sim_start_s is not None:
             rec.sim_s = round(self._sim_time() - rec.sim_start_s, 4)
         self.records.append(rec)

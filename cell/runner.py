@@ -88,7 +88,7 @@ def run_cell(cfg: SystemConfig, devices: Devices, opts: RunOptions, out: Path,
         "wall_s": round(time.perf_counter() - t0, 3),
         "sim_s": round(sim.sim_time_s, 3) if sim is not None else None,
         "perception_ms": [r.perception_ms for r in records],
-        "planning_ms": [round(r.planning_ms, 2) for r in records],
+        "planning_ms": [r.planning_ms for r in records],
     }
     path = recorder.write_report(report)
     echo(f"cell: {end_state}: picked {report['objects_picked']}"
