@@ -139,6 +139,19 @@ class Arm(Device):
     @abc.abstractmethod
     def _execute(self, trajectory: JointTrajectory, timeout_s: float) -> MoveResult: ...
 
+    def move_linear(self, T_base_tcp_goal: np.ndarray, speed_m_s: float, timeout_s: float) -> MoveResult:
+        """Straight TCP line from the current pose to `T_base_tcp_goal` (blocking). The goal
+        is checked against the workspace box first; the box is convex, so the whole line
+        stays inside it. Joint limits along the line are the driver's to check."""
+        self._require_connected()
+        problem = self.safety.check_pose(T_base_tcp_goal)
+        if problem is not None:
+            raise SafetyViolation(problem)
+        return self._move_linear(np.asarray(T_base_tcp_goal, dtype=float), speed_m_s, timeout_s)
+
+    @abc.abstractmethod
+    def _move_linear(self, T_base_tcp_goal: np.ndarray, speed_m_s: float, timeout_s: float) -> MoveResult: ...
+
     @abc.abstractmethod
     def get_joint_positions(self) -> np.ndarray:
         """Measured joint positions, rad."""

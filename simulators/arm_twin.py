@@ -15,8 +15,10 @@ import numpy as np
 from hal.base import Arm, ArmState, ArmStatus, MoveResult
 from hal.errors import DeviceFault, DeviceTimeout, SafetyViolation
 from hal.registry import register
+from motion.errors import MotionError
 from motion.robot import RobotModel
 from motion.safety import SafetyLimits
+from motion.trajectory import plan_linear_move
 from motion.types import JointTrajectory
 from simulators.context import SimContext
 
@@ -86,6 +88,16 @@ class SimArm(Arm):
             self.sim.set_tcp(self.model.fk(trajectory.q_rad[i]))
         self._finish(ArmState.IDLE)
         return MoveResult(completed=True, duration_s=trajectory.duration_s)
+
+    def _move_linear(self, T_base_tcp_goal: np.ndarray, speed_m_s: float, timeout_s: float) -> MoveResult:
+        """Like a controller's native linear move: plan the line here, then run it through
+        `execute`, which checks every sample against the limits and the box."""
+        try:
+            trajectory = plan_linear_move(self.model, self.get_joint_positions(), T_base_tcp_goal,
+                                          self.model.limits, speed_m_s, label="move_linear")
+        except MotionError as exc:
+            raise SafetyViolation(f"linear move refused: {exc}") from exc
+        return self.execute(trajectory, timeout_s)
 
     def _halted(self, trajectory: JointTrajectory, reached_s: float) -> MoveResult:
         """End a move cut short by stop(), an e-stop or a fault; the arm holds its pose."""

@@ -204,3 +204,23 @@ def test_trajectory_that_does_not_start_at_the_arm_is_refused():
     with pytest.raises(SafetyViolation, match="starts 0.0500 rad away"):
         arm.execute(traj, timeout_s=5.0)
     np.testing.assert_array_equal(arm.get_joint_positions(), q0)
+
+
+def test_move_linear_reaches_the_goal_along_a_straight_line():
+    arm = make_arm()
+    T_start = arm.get_tcp_pose()
+    T_goal = T_start.copy()
+    T_goal[:3, 3] += [0.10, 0.05, -0.15]
+    result = arm.move_linear(T_goal, speed_m_s=0.2, timeout_s=10.0)
+    assert result.completed and arm.sim.sim_time_s == pytest.approx(result.duration_s)
+    assert np.linalg.norm(arm.get_tcp_pose()[:3, 3] - T_goal[:3, 3]) < 1e-4
+
+
+def test_move_linear_outside_the_workspace_is_refused_and_nothing_moves():
+    arm = make_arm()
+    q0, t0 = arm.get_joint_positions(), arm.sim.sim_time_s
+    T_goal = arm.get_tcp_pose()
+    T_goal[2, 3] = -0.05  # below the box floor (-0.01 m)
+    with pytest.raises(SafetyViolation, match="below workspace min"):
+        arm.move_linear(T_goal, speed_m_s=0.2, timeout_s=10.0)
+    assert np.array_equal(arm.get_joint_positions(), q0) and arm.sim.sim_time_s == t0

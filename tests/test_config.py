@@ -79,10 +79,17 @@ def test_yaml_syntax_error_names_the_line(tmp_path):
 
 
 def test_cli_validate_exit_codes_and_no_traceback(config_copy):
-    _edit(config_copy / "system1.yaml", lambda d: d["workspace"].__setitem__("min", [0.1, "a", 0.0]))
+    def break_three(d):
+        d["workspace"]["min"][1] = "a"  # wrong type
+        del d["camera"]["T_base_cam"]["T"]  # missing key
+        d["cell"]["max_atempts_per_spot"] = 3  # unknown key (typo)
+
+    _edit(config_copy / "system1.yaml", break_three)
     cmd = [sys.executable, "-m", "cell.cli", "validate", "--config"]
     bad = subprocess.run(cmd + [str(config_copy / "system1.yaml")], capture_output=True, text=True, cwd=REPO)
     assert bad.returncode == 2
-    assert "workspace.min[1]" in bad.stdout and "Traceback" not in bad.stdout + bad.stderr
+    for path in ("workspace.min[1]", "camera.T_base_cam.T", "cell.max_atempts_per_spot"):
+        assert f"system1.yaml: {path}: expected" in bad.stdout
+    assert "Traceback" not in bad.stdout + bad.stderr
     good = subprocess.run(cmd + [str(CONFIGS / "system2.yaml")], capture_output=True, text=True, cwd=REPO)
     assert good.returncode == 0 and re.match(r"^OK ", good.stdout)
