@@ -19,12 +19,16 @@ def _load(path: str):
         return None, exc
 
 
+def _print_problems(header: str, err) -> None:
+    print(f"{header} ({len(err.problems)} problem(s))")
+    for p in err.problems:
+        print(f"  {p}")
+
+
 def cmd_validate(args) -> int:
     cfg, err = _load(args.config)
     if err is not None:
-        print(f"{args.config}: {len(err.problems)} problem(s)")
-        for p in err.problems:
-            print(f"  {p}")
+        _print_problems(f"{args.config}: invalid", err)
         return EXIT_CONFIG
     print(f"OK {args.config}: {cfg.system.name} "
           f"(robot {cfg.robot.model}/{cfg.system.robot.driver}, camera {cfg.camera.model}/"
@@ -48,9 +52,7 @@ def _setup_logging(out: Path) -> None:
 def cmd_run(args) -> int:
     cfg, err = _load(args.config)
     if err is not None:
-        print(f"{args.config}: invalid configuration ({len(err.problems)} problem(s)); run `cell validate`:")
-        for p in err.problems:
-            print(f"  {p}")
+        _print_problems(f"{args.config}: invalid, nothing started", err)
         return EXIT_CONFIG
     from cell.runner import RunOptions, run_cell
     from cell.wiring import build_devices

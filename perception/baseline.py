@@ -14,7 +14,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from perception.errors import EmptyCloud, InvalidInput, PlaneNotFound
+from perception.errors import EmptyCloud, InvalidInput, PlaneNotFound, checked_points
 from perception.scoring import height_score, scorenet_ddagger
 from perception.types import Instance, PerceptionParams, PointCloud, TablePlane
 
@@ -162,16 +162,9 @@ class BaselineDetector:
 
     def detect(self, cloud: PointCloud, workspace_min_m: np.ndarray,
                workspace_max_m: np.ndarray) -> list[Instance]:
-        p = np.asarray(cloud.p_base, dtype=float)
+        p = checked_points(cloud.p_base, 3, "cloud.p_base")
         box_min = np.asarray(workspace_min_m, dtype=float)
         box_max = np.asarray(workspace_max_m, dtype=float)
-        if p.ndim != 2 or p.shape[1] != 3:
-            raise InvalidInput(f"cloud.p_base must be (N, 3), got shape {p.shape}")
-        if len(p) == 0:
-            raise EmptyCloud("the point cloud is empty")
-        if not np.all(np.isfinite(p)):
-            raise InvalidInput(f"{np.count_nonzero(~np.isfinite(p).all(axis=1))} of {len(p)} "
-                               "cloud points hold NaN/inf")
         if box_min.shape != (3,) or box_max.shape != (3,) or not np.all(box_min < box_max):
             raise InvalidInput(f"workspace box must be two (3,) corners with min < max, got "
                                f"{box_min} and {box_max}")

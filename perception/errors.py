@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 
 class PerceptionError(Exception):
     """Base of every perception error."""
@@ -26,3 +28,16 @@ class NoGraspFound(PerceptionError):
         super().__init__(message)
         self.width_m = width_m  # narrowest extent across the jaws that was measured
         self.max_width_m = max_width_m  # widest extent the gripper accepts (opening − margin)
+
+
+def checked_points(p, dims: int, what: str) -> np.ndarray:
+    """`p` as a float (N, dims) array with N > 0 and only finite values, or a specific error."""
+    arr = np.asarray(p, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != dims:
+        raise InvalidInput(f"{what} must be (N, {dims}), got shape {arr.shape}")
+    if len(arr) == 0:
+        raise EmptyCloud(f"{what}: no points")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise InvalidInput(f"{what}: {int(bad.sum())} of {len(arr)} points hold NaN/inf")
+    return arr

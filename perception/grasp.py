@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from perception.errors import EmptyCloud, InvalidInput, NoGraspFound
+from perception.errors import InvalidInput, NoGraspFound, checked_points
 from perception.types import GraspCandidate, TablePlane
 
 # Eq. 4 reads the yaw off extreme points; on a rectangle lying (almost) along the axes the
@@ -31,14 +31,7 @@ TOP_PERCENTILE = 99.0
 
 
 def _check_xy(p_xy: np.ndarray) -> np.ndarray:
-    p_xy = np.asarray(p_xy, dtype=float)
-    if p_xy.ndim != 2 or p_xy.shape[1] != 2:
-        raise InvalidInput(f"points must be (N, 2) xy, got shape {p_xy.shape}")
-    if len(p_xy) == 0:
-        raise EmptyCloud("no points to compute a yaw from")
-    if not np.all(np.isfinite(p_xy)):
-        raise InvalidInput("points hold NaN/inf")
-    return p_xy
+    return checked_points(p_xy, 2, "xy points for a yaw")
 
 
 def grasp_yaw_eq4(p_xy: np.ndarray) -> float:
@@ -125,10 +118,8 @@ def grasp_pose(instance_points_base: np.ndarray, center_base: np.ndarray, table:
     z = max(top − finger_depth/2 − clearance, table + finger_depth/2 + clearance), i.e. as
     deep as the object allows while the fingertips stay `clearance_m` above the table
     (taken below the TCP; a few degrees of tilt change it by < 1 mm across the pads)."""
-    p = np.asarray(instance_points_base, dtype=float)
+    p = checked_points(instance_points_base, 3, "instance points")
     c = np.asarray(center_base, dtype=float)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise InvalidInput(f"instance points must be (N, 3), got shape {p.shape}")
     if c.shape != (3,) or not np.all(np.isfinite(c)):
         raise InvalidInput(f"center_base must be a finite (3,) point, got {center_base!r}")
     if not (max_opening_m > 0 and finger_depth_m > 0 and clearance_m >= 0

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from perception.errors import EmptyCloud, InvalidInput
+from perception.errors import InvalidInput, checked_points
 from perception.types import Instance, TablePlane
 
 
@@ -18,13 +18,7 @@ def height_score(p_base_instance: np.ndarray, table: TablePlane, height_ref_m: f
     without giving units; dividing by a reference height and clipping makes the two terms
     commensurate, so α keeps its meaning as a weight, and objects taller than the reference
     all get the full height bonus (the paper's aim is only to prefer higher objects)."""
-    p = np.asarray(p_base_instance, dtype=float)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise InvalidInput(f"instance points must be (N, 3), got shape {p.shape}")
-    if len(p) == 0:
-        raise EmptyCloud("cannot score the height of an instance without points")
-    if not np.all(np.isfinite(p)):
-        raise InvalidInput("instance points hold NaN/inf")
+    p = checked_points(p_base_instance, 3, "instance points")
     if not height_ref_m > 0:
         raise InvalidInput(f"height_ref_m must be > 0, got {height_ref_m}")
     mean_height_m = float(np.mean(table.height_above(p)))
