@@ -338,13 +338,11 @@ class CellController:
         return "placed"
 
     def _retreat(self) -> str:
-        segments = []
         T_now = self.dev.arm.get_tcp_pose()
         floor_z = self.grasp.top_z_m + self.cfg.system.motion.approach_height_m
         if T_now[2, 3] < floor_z:  # after a miss the fingers are still down at the object
             T_up = T_now.copy()
             T_up[2, 3] = floor_z
-            segments.append(self._linear_move(self.dev.arm.get_joint_positions(), T_up, "retreat_up"))
-            self._execute(segments)
+            self._execute([self._linear_move(self.dev.arm.get_joint_positions(), T_up, "retreat_up")])
         self._execute([self._joint_move(self.dev.model.spec.home_rad, "home")])
         return "retreated"

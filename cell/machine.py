@@ -47,7 +47,6 @@ TRANSITIONS = [
     {"trigger": "slipped", "source": S.lifting, "dest": S.retreating},
     {"trigger": "placed", "source": S.placing, "dest": S.retreating},
     {"trigger": "retreated", "source": S.retreating, "dest": S.capturing},
-    {"trigger": "stop_cycling", "source": S.retreating, "dest": S.idle},
     {"trigger": "pause", "source": PAUSABLE, "dest": S.paused, "before": "remember_paused_from"},
     # `resume` returns to the state the pause interrupted: one transition per candidate,
     # guarded by the remembered state.

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from hal.base import CameraIntrinsics
 
@@ -47,4 +47,3 @@ class GripperSpec:
     finger_width_m: float = 0.02  # pad extent along TCP y
     finger_thickness_m: float = 0.008  # pad extent along TCP x (outside the opening)
     close_time_s: float = 0.6
-    options: dict = field(default_factory=dict)
