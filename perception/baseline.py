@@ -45,7 +45,7 @@ def crop_to_box(p_base: np.ndarray, box_min_m: np.ndarray, box_max_m: np.ndarray
     return np.flatnonzero(inside)
 
 
-def _group_means(group_of_point: np.ndarray, p: np.ndarray) -> np.ndarray:
+def group_means(group_of_point: np.ndarray, p: np.ndarray) -> np.ndarray:
     """(G, 3) mean of the points of each group 0..G−1 (every group non-empty)."""
     counts = np.bincount(group_of_point)
     return np.stack([np.bincount(group_of_point, weights=p[:, i]) / counts for i in range(3)],
@@ -72,7 +72,7 @@ def voxel_downsample(p: np.ndarray,
         voxel_of_point = index_of_cell[flat]
     else:
         voxel_keys, voxel_of_point = np.unique(flat, return_inverse=True)
-    centroids = _group_means(voxel_of_point, p)
+    centroids = group_means(voxel_of_point, p)
     column_of_voxel = np.unique(voxel_keys // dims[2], return_inverse=True)[1]
     return centroids, voxel_of_point, column_of_voxel
 
@@ -197,7 +197,7 @@ class BaselineDetector:
         # Cluster the foreground at voxel resolution: one centroid per voxel, of its
         # foreground points only.
         fg_voxel_of_point = np.unique(voxel_of_point[fg_point], return_inverse=True)[1]
-        fg_centroids = _group_means(fg_voxel_of_point, p_crop[fg_point])
+        fg_centroids = group_means(fg_voxel_of_point, p_crop[fg_point])
         label = euclidean_clusters(fg_centroids, self.params.cluster_radius_m)[fg_voxel_of_point]
         order = np.argsort(label, kind="stable")
         starts = np.flatnonzero(np.diff(label[order])) + 1

@@ -62,7 +62,9 @@ def camera_to_base(p_cam: np.ndarray, R: np.ndarray, T: np.ndarray) -> np.ndarra
         raise InvalidInput("hand-eye calibration holds NaN/inf")
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
         raise InvalidInput(f"R is not a rotation matrix: {R.tolist()}")
-    return p_cam @ R.T + T
+    # Elementwise on purpose: a (N,3)@(3,3) matmul goes to multithreaded BLAS, which on a
+    # busy 2-core machine was up to 20x slower than this for 2 M points.
+    return p_cam[:, 0:1] * R[:, 0] + p_cam[:, 1:2] * R[:, 1] + p_cam[:, 2:3] * R[:, 2] + T
 
 
 def frame_to_cloud(depth_m: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray,

@@ -1,4 +1,5 @@
-"""Seeded tabletop scenes mirroring the paper's grasping scenarios (Experiment section).
+"""Seeded tabletop scenes mirroring the paper's grasping scenarios (Experiment section),
+and the "Boxes" training worlds (make_boxes_world).
 
 Base frame = robot base frame. The table top is the plane through (0.5, -0.1, 0) with a
 seeded tilt of 0.2°–0.8°; every object stands on it (or on a flat top of another object)
@@ -11,6 +12,7 @@ from __future__ import annotations
 import colorsys
 import math
 from dataclasses import dataclass, field
+from typing import Callable, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -56,6 +58,15 @@ STACK_SUPPORT_KINDS = {2: ("cylinder", "arch", "chamfered_cube"),
                        5: ("snack_box", "soap_bar", "soda_can")}
 STACK_TOP_KINDS = {2: ("cylinder", "triangular_prism", "arch", "chamfered_cube", "half_cylinder"),
                    5: ("snack_box", "soap_bar", "mug", "bowl", "soda_can")}
+
+# The "Boxes" training worlds (paper: Boxes dataset): seen blocks only.
+BOXES_SCENARIO = 0  # World.scenario of a boxes world, and its random stream
+BOXES_N_BLOCKS = (3, 10)
+BOXES_ROW_LENGTHS = (2, 4)  # blocks per side-by-side contact row
+BOXES_APART_GAP_RANGE_M = (0.003, 0.03)  # per scene: loose blocks from nearly touching to finger room
+# A stacked block may rest right against a neighbour (as in a real pile); the xy clearance
+# to every object but its support only has to rule out overlap.
+BOXES_STACK_GAP_M = TOUCH_GAP_RANGE_M[0] / 2
 
 
 class ScenarioError(RuntimeError):
@@ -215,14 +226,21 @@ def _stacked(layout: _Layout, scenario: int, pool: tuple[str, ...]) -> bool:
     ground = supports + list(rng.choice(pool, n - 2 * n_top))
     if not _spread(layout, ground, UNSEEN_GAP_M):
         return False
+    return _stack(layout, STACK_TOP_KINDS[scenario], n_top, UNSEEN_GAP_M / 2)
+
+
+def _stack(layout: _Layout, top_kinds: Sequence[str], n_top: int, min_gap_m: float) -> bool:
+    """Stand n_top objects of random top_kinds on random flat tops among the placed
+    objects, each on a different one; a stacked one may carry the next (a tower)."""
+    rng = layout.rng
     carriers = [(p.obj, p.shape) for p in layout.placed if p.shape.support_half_extents_m is not None]
     rng.shuffle(carriers)
     for _ in range(n_top):
         if not carriers:
             return False
         support, support_shape = carriers.pop()
-        top = make_shape(str(rng.choice(STACK_TOP_KINDS[scenario])))
-        obj = layout.on_top(top, support, support_shape, UNSEEN_GAP_M / 2)
+        top = make_shape(str(rng.choice(top_kinds)))
+        obj = layout.on_top(top, support, support_shape, min_gap_m)
         if obj is None:
             return False
         if top.support_half_extents_m is not None and rng.random() < 0.3:
@@ -239,18 +257,60 @@ def _seen_touching(layout: _Layout) -> bool:
         rows.pop()
     kinds = list(rng.choice(list(shapes.SEEN_BLOCK_SIZES_M), n))
     for length in rows:
-        prev_shape = make_shape(kinds.pop())
-        prev = layout.on_table(prev_shape, SEEN_GAP_M)
-        row: tuple[SimObject, ...] = ()
-        for _ in range(length - 1):
-            if prev is None:
-                return False
-            row += (prev,)
-            shape = make_shape(kinds.pop())
-            prev, prev_shape = layout.beside(shape, prev, prev_shape, row, SEEN_GAP_M), shape
-        if prev is None:
+        if not _row(layout, kinds, length, SEEN_GAP_M):
             return False
     return _spread(layout, kinds, SEEN_GAP_M)
+
+
+def _row(layout: _Layout, kinds: list[str], length: int, min_gap_m: float) -> bool:
+    """A chain of `length` blocks (kinds popped from the end of `kinds`), each in
+    side-by-side contact with the previous one, min_gap_m from everything else."""
+    prev_shape = make_shape(kinds.pop())
+    prev = layout.on_table(prev_shape, min_gap_m)
+    row: tuple[SimObject, ...] = ()
+    for _ in range(length - 1):
+        if prev is None:
+            return False
+        row += (prev,)
+        shape = make_shape(kinds.pop())
+        prev, prev_shape = layout.beside(shape, prev, prev_shape, row, min_gap_m), shape
+    return prev is not None
+
+
+def _row_lengths(n_blocks: int, rng: np.random.Generator) -> list[int]:
+    """Split n_blocks into contact rows of BOXES_ROW_LENGTHS blocks (none for fewer than
+    2); a single one left over joins the last row."""
+    rows: list[int] = []
+    while n_blocks - sum(rows) >= 2:
+        rows.append(min(int(rng.integers(BOXES_ROW_LENGTHS[0], BOXES_ROW_LENGTHS[1] + 1)),
+                        n_blocks - sum(rows)))
+    if rows and sum(rows) < n_blocks:
+        rows[-1] += 1
+    return rows
+
+
+def _boxes(layout: _Layout) -> bool:
+    """3–10 seen blocks in a random mix of contact rows, loose blocks and blocks stacked
+    on blocks. A scene's style is drawn first: no rows (loose and stacked), some rows, or
+    most of the blocks in rows — so the set holds scenes where most blocks touch."""
+    rng = layout.rng
+    n = int(rng.integers(BOXES_N_BLOCKS[0], BOXES_N_BLOCKS[1] + 1))
+    kinds = list(rng.choice(list(shapes.SEEN_BLOCK_SIZES_M), n))
+    style = int(rng.integers(3))
+    if style == 0:
+        n_rowed = 0
+    elif style == 1:
+        n_rowed = int(rng.integers(2, n // 2 + 2))
+    else:
+        n_rowed = n // 2 + 1 + int(rng.integers(0, n - n // 2))
+    n_top = int(rng.integers(0, min(n - n_rowed, n // 2) + 1))
+    gap = float(rng.uniform(*BOXES_APART_GAP_RANGE_M))
+    for length in _row_lengths(n_rowed, rng):
+        if not _row(layout, kinds, length, gap):
+            return False
+    # The stacked blocks draw their own kinds; the rest of `kinds` stands loose.
+    return (_spread(layout, kinds[n_top:], gap)
+            and _stack(layout, list(shapes.SEEN_BLOCK_SIZES_M), n_top, BOXES_STACK_GAP_M))
 
 
 def _build(scenario: int, layout: _Layout) -> bool:
@@ -282,10 +342,9 @@ def _distinct_colours(n: int, rng: np.random.Generator) -> list[tuple[int, int, 
             for i in range(n)]
 
 
-def make_world(scenario: int, seed: int) -> World:
-    """The scene of `scenario` (see SCENARIOS) for `seed`; identical for identical inputs."""
-    if scenario not in SCENARIOS:
-        raise ValueError(f"unknown scenario {scenario}; expected one of {sorted(SCENARIOS)}")
+def _generate(scenario: int, seed: int, build: Callable[[_Layout], bool],
+              meets_targets: Callable[[World], bool], what: str) -> World:
+    """A world on a freshly tilted table: layouts from `build` until one meets the targets."""
     rng = np.random.default_rng([seed, scenario])
     R_base_table = _table_rotation(rng)
     world = World(table_normal=R_base_table[:, 2].copy(), table_point=TABLE_POINT_M.copy(),
@@ -293,16 +352,29 @@ def make_world(scenario: int, seed: int) -> World:
     world.static = _static_structure(world, R_base_table)
     for _ in range(_MAX_SCENE_ATTEMPTS):
         layout = _Layout(R_base_table, world, rng)
-        if not _build(scenario, layout):
+        if not build(layout):
             continue
         world.objects = [p.obj for p in layout.placed]
-        if _meets_targets(scenario, world):
+        if meets_targets(world):
             for obj, rgb in zip(world.objects, _distinct_colours(len(world.objects), rng)):
                 obj.color_rgb = rgb
             world.touch()
             return world
-    raise ScenarioError(f"scenario {scenario}, seed {seed}: no valid scene "
-                        f"after {_MAX_SCENE_ATTEMPTS} attempts")
+    raise ScenarioError(f"{what}, seed {seed}: no valid scene after {_MAX_SCENE_ATTEMPTS} attempts")
+
+
+def make_world(scenario: int, seed: int) -> World:
+    """The scene of `scenario` (see SCENARIOS) for `seed`; identical for identical inputs."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario}; expected one of {sorted(SCENARIOS)}")
+    return _generate(scenario, seed, lambda layout: _build(scenario, layout),
+                     lambda world: _meets_targets(scenario, world), f"scenario {scenario}")
+
+
+def make_boxes_world(seed: int) -> World:
+    """A "Boxes" training world for `seed` (World.scenario = BOXES_SCENARIO): seen blocks
+    only, touching in rows, loose and stacked (see _boxes); identical for identical seeds."""
+    return _generate(BOXES_SCENARIO, seed, _boxes, lambda world: True, "boxes world")
 
 
 # ---------------------------------------------------------------- scene statistics and checks
