@@ -30,6 +30,10 @@ class NoGraspFound(PerceptionError):
         self.max_width_m = max_width_m  # widest extent the gripper accepts (opening − margin)
 
 
+class InvalidCheckpoint(InvalidInput):
+    """A network checkpoint is missing, unreadable, of another format, or does not fit."""
+
+
 def checked_points(p, dims: int, what: str) -> np.ndarray:
     """`p` as a float (N, dims) array with N > 0 and only finite values, or a specific error."""
     arr = np.asarray(p, dtype=float)
