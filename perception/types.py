@@ -74,6 +74,54 @@ class PerceptionParams:
     height_ref_m: float = 0.03  # H_m = clip(mean height above table / height_ref_m, 0, 1)
     cluster_radius_m: float = 0.01  # baseline Euclidean clustering radius
     plane_distance_m: float = 0.004  # baseline table-plane inlier distance
+    # --- Geo-Clustering on 0.005 m voxel clouds (perception.clustering); the points are
+    # voxel centroids, so surface neighbours sit 5 mm (face) to 7.1 mm (diagonal) apart.
+    # PointGroup ball-query radius: 1.5 voxels links diagonal neighbours on a tilted or
+    # sparsely sampled face but not across a gap of one empty voxel.
+    pointgroup_radius_m: float = 0.0075
+    pointgroup_min_points: int = 10  # smaller PointGroup clusters are noise (−1)
+    # PBNet density radius r for d_θ: the paper's d_θ = 2 was set for PBNet's own data; on
+    # 5 mm voxels r = 1.2 voxels counts only the face neighbours (≤ 4 on a surface, 2 on a
+    # line), so density > 2 keeps surface points and drops strands and specks into L.
+    pbnet_radius_m: float = 0.006
+    pbnet_min_fraction: float = 0.01  # H clusters below this share of the foreground dissolve
+    pbnet_vote_radius_m: float = 0.012  # an L point joins its nearest cluster within this
+    # Closed-set PointGroup's radius in offset-shifted coordinates, where an instance
+    # collapses towards its centre (comparison only).
+    shift_radius_m: float = 0.0075
+    # --- Method `cdrgp` (perception.contact): split touching objects.
+    contact_normal_k: int = 25  # PCA neighbours per normal (a 5 × 5 voxel patch)
+    contact_adjacency_m: float = 0.0075  # points this close are neighbours (1.5 voxels)
+    contact_angle_deg: float = 20.0  # region growing: max normal change between neighbours
+    # Region growing: only points flatter than this grow a patch. Loose on purpose: a
+    # tighter bound shatters flat faces at D455 noise levels.
+    contact_max_curvature: float = 0.05
+    contact_orient_radius_m: float = 0.02  # side-face orientation looks this far for the top
+    contact_flat_angle_deg: float = 10.0  # LCCP: patches this parallel share a flat edge
+    contact_convex_tol_deg: float = 10.0  # LCCP: concavity below this counts as convex
+    contact_step_m: float = 0.006  # parallel patches this far apart are a height step
+    # Predicted centres (p + offset) of two parts further apart than this are two objects.
+    # Blocks touching side by side have centres ≥ 25 mm apart (the smallest block side),
+    # but a centre is that of the VISIBLE points, pulled towards the faces the camera
+    # sees: 22 mm between two touching 25 mm cubes on the D455. 18 mm keeps a margin
+    # above the smoothed offset noise (≈ 3 mm) and below that.
+    contact_veto_m: float = 0.018
+    contact_centre_k: int = 8  # predicted centres are averaged over this many neighbours
+    contact_bandwidth_m: float = 0.008  # mean-shift bandwidth on predicted centres
+    # Offsets are used in a cluster only when they carry its points at least this share of
+    # the way to a common centre (perception.contact.offset_gain); shorter ones (a network
+    # that did not transfer to the camera) would cut clean objects into pieces.
+    contact_min_offset_gain: float = 0.6
+    contact_min_edge_points: int = 3  # parts touching along fewer points meet at a corner
+    # Shape prior (perception.contact.rectangle_cut) on planar patches (RMS distance to
+    # their plane below contact_planar_rms_m): a patch filling at most
+    # contact_rect_max_whole_fill of its minimum-area rectangle is cut where both sides
+    # fill at least contact_rect_min_fill of theirs (an L of 50 × 25 + 25 × 25 fills 0.75).
+    contact_planar_rms_m: float = 0.0015
+    contact_rect_cell_m: float = 0.0025
+    contact_rect_min_fill: float = 0.9
+    contact_rect_max_whole_fill: float = 0.85
+    contact_min_part_points: int = 15  # smaller parts join their neighbour after the merge
 
 
 @dataclass

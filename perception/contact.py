@@ -1,0 +1,470 @@
+"""Method `cdrgp` (beyond the paper): split geometric clusters that hold several touching
+objects, without retraining for a new camera.
+
+Distance and density clustering (perception.clustering) merge blocks standing side by side
+(gaps < 1 mm). `cdrgp_cluster` starts from the PBNet clusters and splits each one with
+instance cues that are not distance:
+
+- surface shape: normals (PCA of the k nearest voxels) → smooth patches by region growing
+  → LCCP merge (Stein et al., CVPR 2014): adjacent patches join only across a convex edge;
+  the crease where a taller block's side meets a lower block's top is concave, a height
+  step between parallel tops is a step, and both stay cut;
+- a shape prior: a planar patch that is not a rectangle but two (an L, a T, a notched
+  rectangle: the coplanar faces of touching blocks of different sizes) is cut along the
+  seam, and the two pieces never merge again;
+- predicted centres: the network's offsets o_i (point → instance centre). Points are
+  grouped by the mean-shift mode of their (neighbour-averaged) predicted centre p + o,
+  and two adjacent parts whose predicted centres disagree by more than `contact_veto_m`
+  never merge. This is the only cue that separates touching blocks whose union is itself
+  one flat rectangle (same height, aligned ends).
+
+Offsets are trusted only where they work: in a cluster whose offsets do not carry the
+points most of the way to common centres (`offset_gain`, a network on a camera it does not
+know) they are ignored and the split is geometric. Where they are used, a mode split
+inside one object rejoins through the LCCP merge, because the parts' centres agree and the
+edge between them is flat or convex. So a clean object stays whole unless its own offsets
+point at two centres more than `contact_veto_m` apart.
+
+Measured (GT foreground, GT offsets + 7 mm noise, AP50 of perception.evaluation.ap, 40
+scenario-6 and 20 scenario-1 scenes per camera): touching blocks 0.996 (AiNSTEC) and 0.993
+(D455), blocks apart 1.00 on both; by shape alone 0.40 / 0.49 (PBNet: 0.27 / 0.26).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import ConvexHull, QhullError, cKDTree
+
+from perception.clustering import checked_offsets, pbnet_cluster, proposals_of
+from perception.errors import checked_points
+from perception.types import PerceptionParams
+
+# Base +z stands for the table normal: the table is levelled within a few degrees
+# (perception.baseline.MAX_TABLE_TILT_RAD), plenty to tell tops from sides.
+UP = np.array([0.0, 0.0, 1.0])
+# Normals within 45° of UP belong to surfaces seen from above (tops); steeper ones to sides.
+STEEP_COS = float(np.cos(np.deg2rad(45.0)))
+
+
+def estimate_normals(p: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals and curvature of each point from PCA of its k nearest neighbours.
+
+    The normal is the covariance's smallest eigenvector, the curvature the surface
+    variation λ_min / (λ_0 + λ_1 + λ_2) (0 on a plane, 1/3 for isotropic scatter). Normals
+    are not oriented here (see `orient_normals`)."""
+    k = min(k, len(p))
+    _, nbr = cKDTree(p).query(p, k=k)
+    nbr = nbr.reshape(len(p), k)
+    local = p[nbr] - p[nbr].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", local, local) / k
+    evals, evecs = np.linalg.eigh(cov)
+    curvature = evals[:, 0] / np.maximum(evals.sum(axis=1), 1e-18)
+    return evecs[:, :, 0], curvature
+
+
+def orient_normals(p: np.ndarray, normals: np.ndarray, face: np.ndarray, up: np.ndarray,
+                   radius_m: float) -> np.ndarray:
+    """Normals turned outward, for a camera that looks down on the table.
+
+    A surface facing up (within 45° of `up`) is seen from above, so its normal points up.
+    A steep surface (a side face) has its object's body on the side where the object
+    rises above it: each steep point votes with Σ (p_j − p_i)·n_i over its neighbours j
+    within `radius_m` that lie higher by a quarter of that radius (positive: n_i points
+    into the body), and all steep points of one `face` (a region-growing patch) flip
+    together on the sum of their votes — low points of a side face may have no higher
+    point of the top within reach, the face as a whole has. This stays right at a concave
+    crease, where the lower neighbour's top is on the OUTER side of the taller block's
+    face but below it."""
+    n = normals.copy()
+    n[n @ up < 0] *= -1.0
+    steep = np.abs(n @ up) < STEEP_COS
+    if not np.any(steep):
+        return n
+    # One sign per face first: on a vertical face n·up is noise, so "up" leaves the
+    # signs mixed. Each steep face point is aligned with its face's principal normal
+    # direction (largest eigenvector of Σ n nᵀ); crease points (face −1) are their own
+    # group.
+    group = np.where(face >= 0, face, -1 - np.arange(len(p)))
+    groups, group_of = np.unique(np.where(steep, group, np.iinfo(np.int64).min),
+                                 return_inverse=True)
+    outer = np.stack([np.bincount(group_of, weights=n[:, a] * n[:, b], minlength=len(groups))
+                      for a in range(3) for b in range(3)], axis=1).reshape(-1, 3, 3)
+    reference = np.linalg.eigh(outer)[1][:, :, 2]
+    reference[reference @ up < 0] *= -1.0  # eigh's sign is arbitrary; keep "up" where it says
+    n[steep & (np.einsum("ij,ij->i", n, reference[group_of]) < 0)] *= -1.0
+    h = p @ up
+    pairs = cKDTree(p).query_pairs(radius_m, output_type="ndarray")
+    pairs = np.concatenate([pairs, pairs[:, ::-1]])  # (i, j): j a neighbour of i
+    i, j = pairs[:, 0], pairs[:, 1]
+    above = steep[i] & (h[j] > h[i] + 0.25 * radius_m)
+    i, j = i[above], j[above]
+    vote = np.bincount(i, weights=np.einsum("ij,ij->i", p[j] - p[i], n[i]), minlength=len(p))
+    inward = np.bincount(group_of, weights=vote, minlength=len(groups)) > 0
+    n[steep & inward[group_of]] *= -1.0
+    return n
+
+
+def _pairs_graph(pairs: np.ndarray, keep: np.ndarray, n: int) -> np.ndarray:
+    """Connected-component labels of n nodes linked by pairs[keep]."""
+    kept = pairs[keep]
+    graph = coo_matrix((np.ones(len(kept), dtype=np.int8), (kept[:, 0], kept[:, 1])),
+                       shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
+def region_growing(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
+                   radius_m: float, max_angle_rad: float, max_curvature: float) -> np.ndarray:
+    """Smooth patches (PCL-style region growing, as one graph computation).
+
+    Neighbours within `radius_m` whose normals differ by < `max_angle_rad` are linked;
+    only smooth points (curvature < `max_curvature`) grow a region, so a link needs one
+    smooth end and an edge point with a blended normal joins a face without bridging two
+    faces. Points left alone (creases) are labelled −1."""
+    pairs = cKDTree(p).query_pairs(radius_m, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.full(len(p), -1, dtype=np.int64)
+    cos = np.abs(np.einsum("ij,ij->i", normals[pairs[:, 0]], normals[pairs[:, 1]]))
+    smooth = curvature < max_curvature
+    similar = cos > np.cos(max_angle_rad)
+    core = similar & smooth[pairs[:, 0]] & smooth[pairs[:, 1]]
+    labels = np.full(len(p), -1, dtype=np.int64)
+    comp = _pairs_graph(pairs, core, len(p))
+    labels[smooth] = comp[smooth]
+    # Edge points (not smooth) join the patch of their most similar smooth neighbour.
+    border = similar & (smooth[pairs[:, 0]] != smooth[pairs[:, 1]])
+    if np.any(border):
+        bp = pairs[border]
+        rough, anchor = np.where(smooth[bp[:, 0]][:, None], bp[:, ::-1], bp).T
+        best = np.lexsort((-cos[border], rough))
+        first = np.ones(len(best), dtype=bool)
+        first[1:] = rough[best][1:] != rough[best][:-1]
+        labels[rough[best][first]] = labels[anchor[best][first]]
+    return labels
+
+
+def smoothed_centres(p: np.ndarray, offset_m: np.ndarray, k: int) -> np.ndarray:
+    """Predicted centres p + o averaged over each point's k nearest neighbours (itself
+    included). Per-point offset errors are largely independent, the true centre is the
+    same for neighbours on one object, so the average is √k times tighter; at a seam a
+    few points average two centres, which the mode assignment absorbs."""
+    k = min(k, len(p))
+    nbr = cKDTree(p).query(p, k=k)[1].reshape(len(p), k)
+    return (p + offset_m)[nbr].mean(axis=1)
+
+
+def mean_shift_modes(q: np.ndarray, bandwidth_m: float, iterations: int = 30) -> np.ndarray:
+    """Mode of each predicted centre q (N, 3) under a Gaussian kernel of `bandwidth_m`.
+
+    Seeds are the occupied cells of a grid of pitch `bandwidth_m` (bin seeding: one seed
+    per cell does the work of all its points); seeds converging within one bandwidth are
+    one mode, and each point takes the nearest mode."""
+    cell = np.floor(q / bandwidth_m).astype(np.int64)
+    _, seed_of_point = np.unique(cell, axis=0, return_inverse=True)
+    seed_of_point = seed_of_point.reshape(-1)
+    counts = np.bincount(seed_of_point)
+    y = np.stack([np.bincount(seed_of_point, weights=q[:, i]) / counts for i in range(3)],
+                 axis=1)
+    inv = -0.5 / bandwidth_m**2
+    tree = cKDTree(q)
+    for _ in range(iterations):
+        # The kernel is cut at 3 bandwidths (weights < 1.2 %), so each seed only sees
+        # the centres near it: cost grows with the points, not points × seeds.
+        w = cKDTree(y).sparse_distance_matrix(tree, 3.0 * bandwidth_m, output_type="coo_matrix")
+        w.data = np.exp(inv * w.data**2)
+        w = w.tocsr()
+        total = np.asarray(w.sum(axis=1)).reshape(-1)
+        y_new = np.where(total[:, None] > 0, (w @ q) / np.maximum(total, 1e-300)[:, None], y)
+        moved = np.abs(y_new - y).max()
+        y = y_new
+        if moved < 1e-2 * bandwidth_m:
+            break
+    pairs = cKDTree(y).query_pairs(bandwidth_m, output_type="ndarray")
+    mode_of_seed = _pairs_graph(pairs, np.ones(len(pairs), dtype=bool), len(y))
+    n_modes = int(mode_of_seed.max()) + 1
+    modes = np.stack([np.bincount(mode_of_seed, weights=y[:, i], minlength=n_modes)
+                      for i in range(3)], axis=1) / np.bincount(mode_of_seed)[:, None]
+    # Each point takes its nearest mode: a grid cell may straddle two basins.
+    return cKDTree(modes).query(q, k=1)[1]
+
+
+def offset_gain(p: np.ndarray, q: np.ndarray, mode: np.ndarray) -> float:
+    """How much of the way to a common centre the predicted centres q move the points p,
+    pooled over the modes: g = 1 − Σ (q − q̄)·(p − p̄) / Σ |p − p̄|², means per mode.
+
+    Offsets that reach the centre leave q uncorrelated with p (g ≈ 1); offsets that fall
+    short by a factor s — a network on a camera it was not trained for — leave
+    q − q̄ = (1 − s)(p − p̄), so g ≈ s; no offsets at all give 0. Independent offset noise
+    does not correlate with p, so unlike a spread ratio this does not punish noise."""
+    counts = np.bincount(mode).astype(float)
+
+    def centred(x: np.ndarray) -> np.ndarray:
+        mean = np.stack([np.bincount(mode, weights=x[:, i]) for i in range(3)], axis=1)
+        return x - (mean / counts[:, None])[mode]
+
+    dp = centred(p)
+    return float(1.0 - np.einsum("ij,ij->", centred(q), dp) / max(np.einsum("ij,ij->", dp, dp),
+                                                                  1e-18))
+
+
+def _part_stats(p: np.ndarray, n: np.ndarray, q: np.ndarray | None, part: np.ndarray,
+                n_parts: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Per part 0..n_parts−1: point count, centroid, unit mean normal, mean predicted
+    centre (None without q)."""
+    counts = np.bincount(part, minlength=n_parts).astype(float)
+
+    def mean(x):
+        return np.stack([np.bincount(part, weights=x[:, i], minlength=n_parts) for i in range(3)],
+                        axis=1) / np.maximum(counts, 1)[:, None]
+
+    normal = mean(n)
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    return counts, mean(p), normal, (mean(q) if q is not None else None)
+
+
+def _convex_edges(centroid: np.ndarray, normal: np.ndarray, a: np.ndarray, b: np.ndarray,
+                  params: PerceptionParams) -> np.ndarray:
+    """LCCP edge test between parts a[i] and b[i]: True where they may merge.
+
+    Nearly parallel normals (< contact_flat_angle_deg) are a flat edge: mergeable unless the
+    two parts are parallel planes `contact_step_m` or more apart (a height step between two
+    tops). Otherwise the edge is convex when the normals open away from each other,
+    (n_a − n_b)·(c_a − c_b) > 0, allowing `contact_convex_tol_deg` of noise."""
+    d = centroid[a] - centroid[b]
+    dist = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
+    cos = np.einsum("ij,ij->i", normal[a], normal[b])
+    flat = cos > np.cos(np.deg2rad(params.contact_flat_angle_deg))
+    step = np.abs(np.einsum("ij,ij->i", d, normal[a] + normal[b])) / 2
+    opening = np.einsum("ij,ij->i", normal[a] - normal[b], d) / dist
+    convex = opening > -np.sin(np.deg2rad(params.contact_convex_tol_deg))
+    return np.where(flat, step < params.contact_step_m, convex)
+
+
+def _min_area_frame(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) points in the frame of their minimum-area bounding rectangle (a side of it
+    lies along an edge of the convex hull), shifted to start at 0, and the 2 × 2 rotation
+    R with frame = uv @ R (+ shift)."""
+    identity = np.eye(2)
+    try:
+        hull = uv[ConvexHull(uv).vertices]
+    except QhullError:  # collinear or too few points: any frame will do
+        return uv - uv.min(axis=0), identity
+    edge = np.roll(hull, -1, axis=0) - hull
+    best, best_R, best_area = uv, identity, np.inf
+    for angle in np.unique(np.mod(np.arctan2(edge[:, 1], edge[:, 0]), np.pi / 2)):
+        c, s = np.cos(angle), np.sin(angle)
+        R = np.array([[c, -s], [s, c]])
+        r = uv @ R
+        area = np.prod(r.max(axis=0) - r.min(axis=0))
+        if area < best_area:
+            best, best_R, best_area = r, R, area
+    return best - best.min(axis=0), best_R
+
+
+def rectangle_cut(p: np.ndarray, params: PerceptionParams) -> np.ndarray | None:
+    """Shape prior: where a planar patch is two rectangles side by side (an L, a T or a
+    notched rectangle: the top or side faces of touching blocks of different sizes),
+    the side of the seam each point lies on; None when the patch is one rectangle.
+
+    The patch is seen in its plane, in the frame of its minimum-area rectangle, on a
+    lattice of `contact_rect_cell_m`; a lattice node is covered when a point lies within
+    0.8 voxel of it (so the sampling pattern of the voxels does not matter). The fill of a
+    region is its covered share of its own bounding rectangle. Straight cuts along the
+    lattice are tried; the best one (largest smaller fill of the two sides) is taken when
+    both sides fill at least `contact_rect_min_fill`, the whole patch at most
+    `contact_rect_max_whole_fill`, and each side holds `contact_min_part_points` points.
+    On a steep patch (a side face) only vertical seams are tried: objects stand side by
+    side on the table, and an L of a tall and a low block's sides also splits into a
+    top band and a lower rectangle, which is no pair of objects."""
+    centred = p - p.mean(axis=0)
+    basis = np.linalg.eigh(centred.T @ centred)[1]
+    r, R = _min_area_frame(centred @ basis[:, 1:])
+    frame_axes = basis[:, 1:] @ R  # columns: the frame's axes in 3D
+    steep = abs(basis[:, 0] @ UP) < STEEP_COS
+    axes = [int(np.argmin(np.abs(frame_axes.T @ UP)))] if steep else [0, 1]
+    cell = params.contact_rect_cell_m
+    size = np.floor(r.max(axis=0) / cell).astype(int) + 1
+    if np.any(size < 2):
+        return None
+    nodes = np.stack(np.meshgrid(*(np.arange(n) * cell for n in size), indexing="ij"), axis=-1)
+    reach = 0.8 * params.voxel_size_m
+    covered = (cKDTree(r).query(nodes.reshape(-1, 2), k=1, distance_upper_bound=reach)[0]
+               < np.inf).reshape(size)
+    cell_of_point = np.minimum(np.floor(r / cell).astype(int), size - 1)
+
+    def fill(mask: np.ndarray) -> float:
+        lo = np.floor(r[mask].min(axis=0) / cell).astype(int)
+        hi = np.ceil(r[mask].max(axis=0) / cell).astype(int) + 1
+        return float(covered[lo[0]:hi[0], lo[1]:hi[1]].mean())
+
+    whole = fill(np.ones(len(r), dtype=bool))
+    if whole > params.contact_rect_max_whole_fill:
+        return None
+    best, best_side = params.contact_rect_min_fill, None
+    for axis in axes:
+        for cut in range(1, size[axis]):
+            side = cell_of_point[:, axis] < cut
+            n_side = np.count_nonzero(side)
+            if min(n_side, len(r) - n_side) < params.contact_min_part_points:
+                continue
+            worst = min(fill(side), fill(~side))
+            if worst >= best:
+                best, best_side = worst, side
+    return best_side
+
+
+def cut_non_rectangular(p: np.ndarray, patch: np.ndarray, smooth: np.ndarray,
+                        params: PerceptionParams) -> tuple[np.ndarray, set[tuple[int, int]]]:
+    """`rectangle_cut` applied to every planar patch, again on the pieces until none
+    splits. `patch` labels every point (crease points included: they carry the outline
+    of a face); a patch is planar when the RMS distance of its `smooth` points to their
+    plane is below `contact_planar_rms_m`. Returns the new labels and the pairs (lower
+    label first) of patches that lie across a seam, never to be merged."""
+    patch = patch.copy()
+    seams: set[tuple[int, int]] = set()
+    todo = [int(k) for k in np.unique(patch)]
+    next_label = int(patch.max()) + 1
+    while todo:
+        k = todo.pop()
+        members = np.flatnonzero(patch == k)
+        flat = members[smooth[members]]
+        if len(flat) < 2 * params.contact_min_part_points:
+            continue
+        pts = p[flat] - p[flat].mean(axis=0)
+        if np.sqrt(np.linalg.eigvalsh(pts.T @ pts)[0] / len(pts)) > params.contact_planar_rms_m:
+            continue
+        side = rectangle_cut(p[members], params)
+        if side is None:
+            continue
+        patch[members[side]] = next_label
+        # Both pieces inherit the seams of the patch they came from.
+        seams |= {(k, next_label)} | {(min(o, next_label), max(o, next_label))
+                                      for pair in seams if k in pair
+                                      for o in pair if o != k}
+        todo += [k, next_label]
+        next_label += 1
+    return patch, seams
+
+
+def _fill_from_nearest(p: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Labels with every −1 replaced by the label of the nearest labelled point."""
+    out = labels.copy()
+    rest, done = np.flatnonzero(out < 0), np.flatnonzero(out >= 0)
+    if len(rest) and len(done):
+        out[rest] = out[done[cKDTree(p[done]).query(p[rest], k=1)[1]]]
+    return out
+
+
+def _part_edges(pairs: np.ndarray, part: np.ndarray,
+                big: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Adjacent pairs of big parts (E, 2), lower first, and for each the number of points
+    along their shared edge (the smaller of the two sides' counts of points that have a
+    neighbour in the other part)."""
+    pa, pb = part[pairs[:, 0]], part[pairs[:, 1]]
+    cross = (pa != pb) & big[pa] & big[pb]
+    # (this part, other part, point of this part) for both ends of every crossing pair
+    ends = np.unique(np.concatenate([np.stack([pa[cross], pb[cross], pairs[cross, 0]], axis=1),
+                                     np.stack([pb[cross], pa[cross], pairs[cross, 1]], axis=1)]),
+                     axis=0)
+    directed, count = np.unique(ends[:, :2], axis=0, return_counts=True)
+    lower = directed[:, 0] < directed[:, 1]
+    edges = directed[lower]
+    # Every edge (a, b) appears in both directions; its points on b's side are (b, a).
+    reverse = {(int(b), int(a)): c for (b, a), c in zip(directed[~lower], count[~lower])}
+    contact = np.array([min(c, reverse[(int(b), int(a))]) for (a, b), c in
+                        zip(edges, count[lower])], dtype=np.int64)
+    return edges.reshape(-1, 2), contact
+
+
+def split_touching(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
+                   offset_m: np.ndarray | None, params: PerceptionParams) -> np.ndarray:
+    """Segments (labels 0..K−1, every point labelled) of ONE geometric cluster.
+
+    1. smooth patches by region growing; crease points (in no patch) join the patch of
+       their nearest point, so that patches on either side of a crease are adjacent, but
+       a patch's normal and centroid come from its smooth points only; normals are then
+       turned outward face by face;
+    2. planar patches that are two rectangles are cut at the seam (`cut_non_rectangular`);
+    3. with offsets that pass `offset_gain`, each patch is cut further by the mean-shift
+       mode of its predicted centres; the pieces split into spatially connected parts;
+    4. adjacent parts (points within `contact_adjacency_m`) merge when they share an edge
+       of at least `contact_min_edge_points` points, the edge passes the LCCP test, it is
+       no seam of step 2 and, with offsets, their mean predicted centres agree within
+       `contact_veto_m`;
+    5. parts with fewer than `contact_min_part_points` smooth points take no part in the
+       merge and join the segment of their nearest point afterwards (a crease strip or a
+       noisy speck is no object)."""
+    adj = params.contact_adjacency_m
+    patch = region_growing(p, normals, curvature, adj, np.deg2rad(params.contact_angle_deg),
+                           params.contact_max_curvature)
+    smooth = patch >= 0
+    if not np.any(smooth):
+        return np.zeros(len(p), dtype=np.int64)
+    # Region growing compares normals up to sign; LCCP needs them outward.
+    normals = orient_normals(p, normals, patch, UP, params.contact_orient_radius_m)
+    filled, seams = cut_non_rectangular(p, _fill_from_nearest(p, patch), smooth, params)
+    key = filled
+    q = None
+    if offset_m is not None:
+        q = smoothed_centres(p, offset_m, params.contact_centre_k)
+        mode = mean_shift_modes(q, params.contact_bandwidth_m)
+        if offset_gain(p, q, mode) >= params.contact_min_offset_gain:
+            key = key * (mode.max() + 1) + mode
+        else:
+            q = None  # offsets that do not gather points carry no instance cue here
+    pairs = cKDTree(p).query_pairs(adj, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.zeros(len(p), dtype=np.int64)
+    part = _pairs_graph(pairs, key[pairs[:, 0]] == key[pairs[:, 1]], len(p))
+    n_parts = int(part.max()) + 1
+    counts, centroid, normal, centre = _part_stats(
+        p[smooth], normals[smooth], q[smooth] if q is not None else None, part[smooth], n_parts)
+    big = counts >= params.contact_min_part_points
+    edges, contact = _part_edges(pairs, part, big)
+    ok = _convex_edges(centroid, normal, edges[:, 0], edges[:, 1], params)
+    # Parts meeting at a corner only (a taller block's side and the lower block's top
+    # beside it) share no edge to judge.
+    ok &= contact >= params.contact_min_edge_points
+    patch_of_part = np.empty(n_parts, dtype=np.int64)
+    patch_of_part[part] = filled
+    across = np.sort(patch_of_part[edges], axis=1)
+    ok &= np.array([(int(a), int(b)) not in seams for a, b in across], dtype=bool)
+    if centre is not None:
+        ok &= np.linalg.norm(centre[edges[:, 0]] - centre[edges[:, 1]], axis=1) \
+            <= params.contact_veto_m
+    segment = _pairs_graph(edges.reshape(-1, 2), ok, n_parts)
+    labels = np.where(big[part], segment[part], -1)
+    if not np.any(labels >= 0):
+        return np.zeros(len(p), dtype=np.int64)
+    return np.unique(_fill_from_nearest(p, labels), return_inverse=True)[1]
+
+
+def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None,
+                  params: PerceptionParams) -> np.ndarray:
+    """Method `cdrgp`: PBNet clusters (Alg. 1 lines 4–11, original coordinates), each split
+    into its touching objects by `split_touching`. Labels (N,), −1 = unclustered.
+
+    `offset_m` (N, 3) are the network's point → centre offsets, or None to split by
+    surface shape alone."""
+    p = checked_points(p, 3, "foreground points")
+    if offset_m is not None:
+        offset_m = checked_offsets(offset_m, p)
+    labels = pbnet_cluster(p, params.pbnet_radius_m, params.d_theta,
+                           params.pbnet_min_fraction, params.pbnet_vote_radius_m)
+    clustered = np.flatnonzero(labels >= 0)
+    if len(clustered) == 0:
+        return labels
+    normals, curvature = estimate_normals(p[clustered], params.contact_normal_k)
+    out = np.full(len(p), -1, dtype=np.int64)
+    position = np.empty(len(p), dtype=np.int64)
+    position[clustered] = np.arange(len(clustered))
+    n_used = 0
+    for members in proposals_of(labels):
+        local = position[members]
+        seg = split_touching(p[members], normals[local], curvature[local],
+                             offset_m[members] if offset_m is not None else None, params)
+        out[members] = seg + n_used
+        n_used += int(seg.max()) + 1
+    return out
+

@@ -1,0 +1,204 @@
+"""Method `cdrgp` (perception.contact): touching objects split, clean ones whole.
+
+Synthetic box surfaces for the single cues; camera-twin scenes (scenario 1: blocks
+apart, scenario 6: blocks touching side by side) of both systems for the AP50 figures,
+with the ground-truth foreground and noisy ground-truth offsets standing in for the
+network."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from perception.clustering import pbnet_cluster, proposals_of
+from perception.contact import (UP, cdrgp_cluster, estimate_normals, mean_shift_modes,
+                                offset_gain, orient_normals, rectangle_cut, region_growing)
+from perception.errors import InvalidInput
+from perception.evaluation.ap import evaluate
+from perception.types import PerceptionParams
+from simulators.dataset import render_scene, rig_of_system
+from simulators.scenarios import make_world
+from test_clustering import box_surface, same_partition
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+P = PerceptionParams()
+NOISE_M = 0.007  # per-axis offset noise of the stand-in network
+
+
+def offsets_to_centres(p: np.ndarray, truth: np.ndarray, sigma_m: float, seed: int = 0,
+                       gain: float = 1.0) -> np.ndarray:
+    """Offsets to each instance's centre (mean of its points) times `gain`, plus noise."""
+    centres = np.stack([p[truth == k].mean(axis=0) for k in range(truth.max() + 1)])
+    rng = np.random.default_rng(seed)
+    return gain * (centres[truth] - p) + rng.normal(0.0, sigma_m, p.shape)
+
+
+def one_segment_per_object(labels: np.ndarray, truth: np.ndarray, min_iou: float = 0.9) -> bool:
+    """As many segments as objects, each object covered by one with IoU ≥ min_iou (a few
+    edge points may go to the neighbour)."""
+    if len(set(labels)) != len(set(truth)):
+        return False
+    for k in set(truth):
+        best = np.bincount(labels[truth == k]).argmax()
+        inter = np.count_nonzero((labels == best) & (truth == k))
+        if inter / np.count_nonzero((labels == best) | (truth == k)) < min_iou:
+            return False
+    return True
+
+
+def with_depth_noise(p: np.ndarray, sigma_m: float = 0.0007, seed: int = 1) -> np.ndarray:
+    return p + np.random.default_rng(seed).normal(0.0, sigma_m, p.shape)
+
+
+# A 50 mm-tall block against a 25 mm one (gap 1 mm): a concave crease between them.
+TALL = box_surface(0.0, 0.0, 0.025, 0.05, 0.05)
+LOW = box_surface(0.026, 0.0, 0.025, 0.05, 0.025)
+# The tall block hides the low block's side facing it, and vice versa up to 25 mm.
+STEP = with_depth_noise(np.vstack([TALL[~((TALL[:, 0] > 0.012) & (TALL[:, 2] < 0.025))],
+                                   LOW[LOW[:, 0] > 0.014]]))
+STEP_TRUTH = np.r_[np.zeros(len(STEP) - np.count_nonzero(LOW[:, 0] > 0.014), int),
+                   np.ones(np.count_nonzero(LOW[:, 0] > 0.014), int)]
+# Two 50 × 25 × 25 blocks side by side (gap 1 mm): their union's top is one flat rectangle.
+LEFT = box_surface(0.0, 0.0, 0.05, 0.025, 0.025)
+RIGHT = box_surface(0.0, 0.026, 0.05, 0.025, 0.025)
+COPLANAR = with_depth_noise(np.vstack([LEFT[LEFT[:, 1] < 0.012], RIGHT[RIGHT[:, 1] > 0.014]]))
+COPLANAR_TRUTH = np.r_[np.zeros(np.count_nonzero(LEFT[:, 1] < 0.012), int),
+                       np.ones(np.count_nonzero(RIGHT[:, 1] > 0.014), int)]
+SINGLE = with_depth_noise(box_surface(0.0, 0.0, 0.075, 0.025, 0.025))
+
+
+def test_normals_of_a_box_point_out_of_it():
+    n, curvature = estimate_normals(SINGLE, P.contact_normal_k)
+    faces = region_growing(SINGLE, n, curvature, P.contact_adjacency_m,
+                           np.deg2rad(P.contact_angle_deg), P.contact_max_curvature)
+    assert len(set(faces) - {-1}) == 5  # top and four sides
+    n = orient_normals(SINGLE, n, faces, UP, P.contact_orient_radius_m)
+    # A 25 mm-wide top is 5 voxels across: 25 neighbours reach over its edges, which
+    # tilts the normals there (45° on the edges), but never turns them.
+    top = SINGLE[:, 2] > 0.024
+    assert np.all(n[top] @ UP > 0.0)
+    inner = top & (np.abs(SINGLE[:, 1]) < 0.008) & (np.abs(SINGLE[:, 0]) < 0.03)
+    assert np.all(n[inner] @ UP > 0.95)
+    edge = top & (np.abs(SINGLE[:, 1]) > 0.01)
+    assert np.median(curvature[inner]) < np.median(curvature[edge])
+    face = (SINGLE[:, 0] > 0.037) & (SINGLE[:, 2] < 0.015) & (np.abs(SINGLE[:, 1]) < 0.005)
+    assert np.all(n[face, 0] > 0.9)  # the +x end face: outward is +x
+    face = (SINGLE[:, 1] < -0.012) & (SINGLE[:, 2] < 0.015) & (np.abs(SINGLE[:, 0]) < 0.025)
+    assert np.all(n[face, 1] < -0.9)  # the −y side face: outward is −y
+
+
+def test_concave_crease_splits_without_offsets():
+    assert len(set(pbnet_cluster(STEP, P.pbnet_radius_m, P.d_theta, P.pbnet_min_fraction,
+                                 P.pbnet_vote_radius_m))) == 1
+    labels = cdrgp_cluster(STEP, None, P)
+    assert one_segment_per_object(labels, STEP_TRUTH)
+
+
+def test_coplanar_tops_need_the_offsets():
+    # Geometry alone cannot see the seam of a flat rectangle (the known limit) ...
+    assert len(set(cdrgp_cluster(COPLANAR, None, P))) == 1
+    # ... the predicted centres, 25 mm apart, can.
+    labels = cdrgp_cluster(COPLANAR, offsets_to_centres(COPLANAR, COPLANAR_TRUTH, NOISE_M), P)
+    assert one_segment_per_object(labels, COPLANAR_TRUTH)
+
+
+# A 75 × 25 block with a 25 × 25 one against the middle of its long side, seen from
+# straight above (tops only, as the AiNSTEC sees them): one flat T.
+BAR = box_surface(0.0, 0.0, 0.075, 0.025, 0.025)
+STEM = box_surface(0.0, 0.026, 0.025, 0.025, 0.025)
+T_TOPS = with_depth_noise(np.vstack([BAR[BAR[:, 2] == 0.025], STEM[STEM[:, 2] == 0.025]]))
+T_TRUTH = np.r_[np.zeros(np.count_nonzero(BAR[:, 2] == 0.025), int),
+                np.ones(np.count_nonzero(STEM[:, 2] == 0.025), int)]
+
+
+def test_rectangle_prior_cuts_a_t_but_not_a_rectangle():
+    side = rectangle_cut(T_TOPS, P)
+    assert side is not None and same_partition(side, T_TRUTH)
+    assert rectangle_cut(T_TOPS[T_TRUTH == 0], P) is None
+
+
+def test_coplanar_tops_of_different_sizes_split_by_shape_alone():
+    assert len(set(pbnet_cluster(T_TOPS, P.pbnet_radius_m, P.d_theta, P.pbnet_min_fraction,
+                                 P.pbnet_vote_radius_m))) == 1
+    assert same_partition(cdrgp_cluster(T_TOPS, None, P), T_TRUTH)
+
+
+@pytest.mark.parametrize("sigma_m, gain", [(0.0, 1.0), (0.007, 1.0), (0.010, 1.0),
+                                           (0.007, 0.7), (0.003, 0.4), (0.003, 0.0)])
+def test_a_single_block_stays_whole(sigma_m, gain):
+    truth = np.zeros(len(SINGLE), int)
+    offsets = offsets_to_centres(SINGLE, truth, sigma_m, gain=gain)
+    assert set(cdrgp_cluster(SINGLE, offsets, P)) == {0}
+
+
+def test_short_offsets_are_ignored_not_trusted():
+    # Offsets at 40 % of their length (a net on a camera it does not know) gather no
+    # points, so the split falls back to geometry: coplanar tops stay merged rather than
+    # every block being cut into pieces.
+    offsets = offsets_to_centres(COPLANAR, COPLANAR_TRUTH, 0.003, gain=0.4)
+    assert len(set(cdrgp_cluster(COPLANAR, offsets, P))) == 1
+
+
+def test_offset_gain_measures_how_far_offsets_reach():
+    truth = np.zeros(len(SINGLE), int)
+    for gain in (1.0, 0.5, 0.0):
+        q = SINGLE + offsets_to_centres(SINGLE, truth, 0.005, gain=gain)
+        assert offset_gain(SINGLE, q, truth) == pytest.approx(gain, abs=0.03)
+
+
+def test_mean_shift_finds_the_predicted_centres():
+    rng = np.random.default_rng(0)
+    q = np.vstack([rng.normal(0, 0.003, (80, 3)), rng.normal([0.025, 0, 0], 0.003, (60, 3))])
+    modes = mean_shift_modes(q, P.contact_bandwidth_m)
+    assert same_partition(modes, np.r_[np.zeros(80, int), np.ones(60, int)])
+
+
+def test_bad_offsets_raise():
+    with pytest.raises(InvalidInput, match="offset_m"):
+        cdrgp_cluster(SINGLE, np.zeros((3, 3)), P)
+    with pytest.raises(InvalidInput, match="offset_m"):
+        cdrgp_cluster(SINGLE, np.full(SINGLE.shape, np.nan), P)
+
+
+@lru_cache(maxsize=None)
+def scene(system: int, scenario: int, seed: int) -> dict:
+    return render_scene(make_world(scenario, seed), rig_of_system(CONFIGS / f"system{system}.yaml"),
+                        seed)
+
+
+def ap50(system: int, scenario: int, seeds, method) -> float:
+    """AP50 (perception.evaluation.ap) of `method(p, offsets)` on the ground-truth
+    foreground; a proposal's confidence is its size (no ScoreNet here)."""
+    scenes = []
+    for seed in seeds:
+        s = scene(system, scenario, seed)
+        fg = s["instance"] >= 0
+        p = s["xyz"][fg].astype(float)
+        truth = np.unique(s["instance"][fg], return_inverse=True)[1]
+        proposals = proposals_of(method(p, offsets_to_centres(p, truth, NOISE_M, seed)))
+        scenes.append((truth, proposals, [len(x) for x in proposals]))
+    return evaluate(scenes)["AP50"]
+
+
+def pbnet(p, offsets):
+    return pbnet_cluster(p, P.pbnet_radius_m, P.d_theta, P.pbnet_min_fraction,
+                         P.pbnet_vote_radius_m)
+
+
+def cdrgp(p, offsets):
+    return cdrgp_cluster(p, offsets, P)
+
+
+@pytest.mark.parametrize("system", [1, 2])
+def test_touching_blocks_are_split_on_both_cameras(system):
+    seeds = range(4)
+    assert ap50(system, 6, seeds, pbnet) < 0.5
+    assert ap50(system, 6, seeds, cdrgp) >= 0.9
+
+
+@pytest.mark.parametrize("system", [1, 2])
+def test_blocks_apart_stay_whole_on_both_cameras(system):
+    assert ap50(system, 1, range(3), cdrgp) == pytest.approx(1.0)
