@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
+import time
 from pathlib import Path
+
+from cell.config import METHODS
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG = 0, 1, 2
 
@@ -91,6 +95,76 @@ def cmd_bench(args) -> int:
     return main_bench(args)
 
 
+def _system_for(camera: str) -> Path | None:
+    from cell.evaluate import system_of_camera
+
+    try:
+        return system_of_camera(camera)
+    except ValueError as exc:
+        print(f"cell: {exc}", file=sys.stderr)
+        return None
+
+
+def _kind(text: str):
+    return text if text == "boxes" else int(text)
+
+
+def cmd_dataset_generate(args) -> int:
+    from cell.config import ConfigError
+    from cell.wiring import capture_rig_of_system
+    from simulators.dataset import generate_dataset
+
+    system = _system_for(args.camera)
+    if system is None:
+        return EXIT_CONFIG
+    t0 = time.perf_counter()
+
+    def progress(i: int, path: Path) -> None:
+        print(f"\rdataset: scene {i + 1}/{args.scenes} ({time.perf_counter() - t0:.0f} s)",
+              end="", file=sys.stderr, flush=True)
+
+    try:
+        out = generate_dataset(capture_rig_of_system(system), str(system), _kind(args.kind),
+                               args.scenes, args.seed, args.out, camera_pose_jitter=args.jitter,
+                               on_scene=progress)
+    except (ConfigError, ValueError, FileExistsError) as exc:
+        print(f"\ncell: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    print(f"\ndataset: {args.scenes} scenes of {args.kind} from {system} written to {out}")
+    return EXIT_OK
+
+
+def cmd_train(args) -> int:
+    from perception.nn.train import train
+
+    report = train(args.config, args.resume)
+    print(json.dumps(report, indent=2, default=str))
+    return EXIT_OK
+
+
+def cmd_eval_segmentation(args) -> int:
+    from cell.evaluate import TEST_SEED, eval_segmentation
+
+    system = _system_for(args.camera)
+    if system is None:
+        return EXIT_CONFIG
+    result = eval_segmentation(system, args.method, _kind(args.scenario), args.scenes,
+                               TEST_SEED if args.seed is None else args.seed, args.checkpoint)
+    print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
+    return EXIT_OK
+
+
+def cmd_bench_perception(args) -> int:
+    from cell.evaluate import bench_perception
+
+    system = _system_for(args.camera)
+    if system is None:
+        return EXIT_CONFIG
+    result = bench_perception(system, args.method, args.frames, checkpoint=args.checkpoint)
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    return EXIT_OK
+
+
 def cmd_scenarios(args) -> int:
     from simulators.scenarios import SCENARIOS
 
@@ -126,6 +200,41 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--speed", type=float, default=float("inf"), help="speed factor (default inf)")
     bs.add_argument("--compact", action="store_true", help="one-line JSON")
     bs.set_defaults(func=cmd_bench)
+    bp = bsub.add_parser("perception", help="per-stage perception timings (p50/p95 ms)")
+    bp.add_argument("--camera", required=True, help="camera model (or a system yaml)")
+    bp.add_argument("--method", choices=METHODS, help="detector (default: the system's)")
+    bp.add_argument("--checkpoint", help="network weights (default: the system's)")
+    bp.add_argument("--frames", type=int, default=12)
+    bp.add_argument("--json", action="store_true", help="one-line JSON")
+    bp.set_defaults(func=cmd_bench_perception)
+
+    d = sub.add_parser("dataset", help="synthetic datasets from the camera twins")
+    dsub = d.add_subparsers(dest="dataset", required=True)
+    dg = dsub.add_parser("generate", help="write a cdrgp-boxes-v1 set (docs/PERCEPTION_CONTRACTS.md)")
+    dg.add_argument("--camera", required=True, help="camera model (or a system yaml)")
+    dg.add_argument("--scenes", type=int, required=True)
+    dg.add_argument("--seed", type=int, required=True, help="scene i uses world seed SEED + i")
+    dg.add_argument("--out", required=True)
+    dg.add_argument("--kind", default="boxes", help="boxes (training blocks) or a scenario 1-6")
+    dg.add_argument("--jitter", action="store_true", help="jitter the camera pose per scene")
+    dg.set_defaults(func=cmd_dataset_generate)
+
+    t = sub.add_parser("train", help="train the policy network (configs/perception/boxes.yaml)")
+    t.add_argument("--config", required=True)
+    t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluations that print figures")
+    esub = e.add_subparsers(dest="eval", required=True)
+    es = esub.add_parser("segmentation", help="class-agnostic AP/AP50/AP25 (ScanNet protocol)")
+    es.add_argument("--method", choices=METHODS, help="detector (default: the system's)")
+    es.add_argument("--camera", required=True, help="camera model (or a system yaml)")
+    es.add_argument("--scenario", default="1", help="1-6, or boxes")
+    es.add_argument("--scenes", type=int, default=50)
+    es.add_argument("--seed", type=int, help="first world seed (default 200000: never trained on)")
+    es.add_argument("--checkpoint", help="network weights (default: the system's)")
+    es.add_argument("--json", action="store_true", help="one JSON object")
+    es.set_defaults(func=cmd_eval_segmentation)
 
     sc = sub.add_parser("scenarios", help="list the simulated scenarios")
     sc.set_defaults(func=cmd_scenarios)

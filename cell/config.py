@@ -8,13 +8,16 @@ Every problem in every file is collected and reported as
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator,
+                      model_validator)
+
+from perception.types import PerceptionParams
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Vec6 = Annotated[list[float], Field(min_length=6, max_length=6)]
@@ -167,16 +170,28 @@ class PlaceCfg(Strict):
     bin_max: Vec3
 
 
-class PerceptionCfg(Strict):
-    method: Literal["baseline"] = "baseline"
-    voxel_size_m: Pos = 0.005
-    n_theta: Annotated[int, Field(ge=1)] = 60
-    alpha: Annotated[float, Field(ge=0, le=1)] = 0.3
-    c_theta: Annotated[float, Field(ge=0, le=1)] = 0.5
-    d_theta: Annotated[int, Field(ge=0)] = 2
-    height_ref_m: Pos = 0.03
-    cluster_radius_m: Pos = 0.01
-    plane_distance_m: Pos = 0.004
+METHODS = ("baseline", "pointgroup", "pbnet", "cdrgp", "closed_pointgroup", "closed_pbnet")
+
+def _perception_ranges(cfg):
+    for f in fields(PerceptionParams):
+        value = getattr(cfg, f.name)
+        if value < 0 or (f.name in ("alpha", "c_theta") and value > 1):
+            raise ValueError(f"perception.{f.name} = {value} is out of range "
+                             f"({'[0, 1]' if f.name in ('alpha', 'c_theta') else '>= 0'})")
+    return cfg
+
+
+# Every perception parameter of perception.types.PerceptionParams is a key of the
+# `perception:` section (same name, same default), so the dataclass stays the one source.
+PerceptionCfg = create_model(
+    "PerceptionCfg",
+    __base__=Strict,
+    __validators__={"_ranges": model_validator(mode="after")(_perception_ranges)},
+    method=(Literal[METHODS], "baseline"),
+    # Network weights for the learned methods; relative paths are relative to the system file.
+    checkpoint=(str | None, None),
+    **{f.name: (type(f.default), f.default) for f in fields(PerceptionParams)},
+)
 
 
 class MotionCfg(Strict):

@@ -5,10 +5,11 @@ motion and simulators."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from cell.config import SystemConfig
+from cell.config import SystemConfig, load_system
 from hal import registry
 from hal.base import Arm, Camera, CameraIntrinsics, Gripper
 from hal.specs import CameraSpec, DepthNoise, GripperSpec
@@ -75,6 +76,17 @@ def gripper_spec_of(cfg: SystemConfig) -> GripperSpec:
     return GripperSpec(**g)
 
 
+def capture_rig_of_system(system_yaml: str | Path):
+    """The camera-twin capture rig (camera model, hand-eye pose, pick area, voxel pitch) of a
+    system file, for datasets and evaluation (cell.config.ConfigError when invalid)."""
+    from simulators.dataset import CaptureRig
+
+    cfg = load_system(system_yaml)
+    box = pick_area_of(cfg)
+    return CaptureRig(camera_spec_of(cfg), T_base_cam_of(cfg), box.min_m, box.max_m,
+                      cfg.system.perception.voxel_size_m)
+
+
 def build_devices(cfg: SystemConfig, *, sim: bool, scenario: int, seed: int,
                   speed_factor: float) -> Devices:
     model = RobotModel(robot_spec_from_dict(cfg.robot.model_dump()))
@@ -101,13 +113,29 @@ def build_devices(cfg: SystemConfig, *, sim: bool, scenario: int, seed: int,
     return Devices(camera, arm, gripper, model, safety, sim_ctx)
 
 
-def build_detector(cfg: SystemConfig):
-    """The detector named by `perception.method` (the paper's policy arrives beside it)."""
-    from perception.baseline import BaselineDetector
+def checkpoint_path(cfg: SystemConfig, checkpoint: str | None = None) -> Path:
+    """The network weights of the learned methods: `checkpoint` or `perception.checkpoint`,
+    relative to the system file."""
+    ref = checkpoint or cfg.system.perception.checkpoint
+    if ref is None:
+        raise ValueError(f"{cfg.path}: perception.method {cfg.system.perception.method!r} needs "
+                         f"perception.checkpoint (the trained network weights)")
+    path = Path(ref)
+    return path if path.is_absolute() or checkpoint else cfg.path.parent / path
+
+
+def build_detector(cfg: SystemConfig, method: str | None = None, checkpoint: str | None = None):
+    """The detector of `method` (default: the config's `perception.method`)."""
     from perception.types import PerceptionParams
 
     p = cfg.system.perception
-    params = PerceptionParams(**p.model_dump(exclude={"method"}))
-    if p.method == "baseline":
+    method = method or p.method
+    params = PerceptionParams(**p.model_dump(exclude={"method", "checkpoint"}))
+    if method == "baseline":
+        from perception.baseline import BaselineDetector
+
         return BaselineDetector(params)
-    raise ValueError(f"unknown perception method {p.method!r}")
+    from perception.nn import PolicyNet
+    from perception.policy import PolicyDetector
+
+    return PolicyDetector(PolicyNet.load(checkpoint_path(cfg, checkpoint)), params, method)

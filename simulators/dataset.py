@@ -2,9 +2,8 @@
 docs/PERCEPTION_CONTRACTS.md: world → camera-twin capture (noise on) → base-frame cloud →
 pick-area crop → one point per occupied 0.005 m voxel, labelled by majority.
 
-The camera, its hand-eye pose and the pick area come from a system file, read through
-cell.config and cell.wiring: the one simulators module that imports cell (cell imports
-simulators only inside functions, so there is no import cycle).
+The camera, its hand-eye pose and the pick area come in a `CaptureRig`, which cell.wiring
+builds from a system file (simulators never import cell).
 """
 
 from __future__ import annotations
@@ -17,8 +16,6 @@ from typing import Callable, Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cell.config import load_system
-from cell.wiring import T_base_cam_of, camera_spec_of, pick_area_of
 from hal.specs import CameraSpec
 from perception.baseline import group_means, crop_to_box, voxel_downsample
 from perception.dataset import (BACKGROUND_CLASS, BACKGROUND_INSTANCE, BOXES_KIND, CLASSES, FORMAT,
@@ -48,14 +45,6 @@ class CaptureRig:
     pick_min_m: np.ndarray  # (3,)
     pick_max_m: np.ndarray  # (3,)
     voxel_size_m: float
-
-
-def rig_of_system(system_yaml: str | Path) -> CaptureRig:
-    """The capture rig of a system file (cell.config.ConfigError when it is invalid)."""
-    cfg = load_system(system_yaml)
-    box = pick_area_of(cfg)
-    return CaptureRig(camera_spec_of(cfg), T_base_cam_of(cfg), box.min_m, box.max_m,
-                      cfg.system.perception.voxel_size_m)
 
 
 def kind_name(kind: DatasetKind) -> str:
@@ -138,17 +127,17 @@ def render_scene(world: World, rig: CaptureRig, seed: int,
     }
 
 
-def generate_dataset(system_yaml: str | Path, kind: DatasetKind, n_scenes: int, seed: int,
+def generate_dataset(rig: CaptureRig, system: str, kind: DatasetKind, n_scenes: int, seed: int,
                      out_dir: str | Path, camera_pose_jitter: bool = False,
                      on_scene: Callable[[int, Path], None] | None = None) -> Path:
     """Write a cdrgp-boxes-v1 set of `n_scenes` scenes to `out_dir` (created; refused
     when it already holds a set) and return it. Scene i is world seed `seed + i` of
     `kind` ("boxes" or scenario 1–6) seen by the system's camera twin; `on_scene(i, path)`
-    is called after each scene is written. meta.json is written last."""
+    is called after each scene is written. meta.json is written last. `system` names the
+    system file the rig came from (recorded in meta.json)."""
     if n_scenes < 1:
         raise ValueError(f"n_scenes must be >= 1, got {n_scenes}")
     name = kind_name(kind)  # refuses a bad kind before anything is written
-    rig = rig_of_system(system_yaml)
     out = Path(out_dir)
     if out.exists() and (any(out.glob("scene_*.npz")) or (out / "meta.json").exists()):
         raise FileExistsError(f"{out} already holds a dataset; choose an empty folder")
@@ -162,7 +151,7 @@ def generate_dataset(system_yaml: str | Path, kind: DatasetKind, n_scenes: int, 
         if on_scene is not None:
             on_scene(i, path)
     save_meta(out, {
-        "format": FORMAT, "camera": rig.camera.model, "system": str(system_yaml),
+        "format": FORMAT, "camera": rig.camera.model, "system": str(system),
         "voxel_size_m": rig.voxel_size_m, "classes": list(CLASSES),
         "kind": name,
         "seeds": seeds, "n_scenes": n_scenes, "camera_pose_jitter": camera_pose_jitter,

@@ -17,7 +17,8 @@ from perception.deproject import camera_to_base, depth_to_points_cam
 from simulators import shapes
 from simulators.camera_twin import SimCamera
 from simulators.context import SimContext
-from simulators.dataset import generate_dataset, rig_of_system
+from cell.wiring import capture_rig_of_system as rig_of_system
+from simulators.dataset import generate_dataset
 from simulators.geometry import objects_touching
 from simulators.scenarios import (BOXES_N_BLOCKS, BOXES_SCENARIO, TOUCH_TOL_M, make_boxes_world,
                                   make_world, physical_problems)
@@ -43,11 +44,11 @@ def sets(tmp_path_factory) -> dict[str, Path]:
     with the same seed, D455 on scenario 6 and 2, and D455 scenario 6 with jitter."""
     root = tmp_path_factory.mktemp("sets")
     return {
-        "s1": generate_dataset(SYSTEM1, "boxes", 2, 0, root / "s1"),
-        "s1_again": generate_dataset(SYSTEM1, "boxes", 2, 0, root / "s1_again"),
-        "s2": generate_dataset(SYSTEM2, 6, 2, 10, root / "s2"),
-        "s2_unseen": generate_dataset(SYSTEM2, 2, 1, 20, root / "s2_unseen"),
-        "s2_jitter": generate_dataset(SYSTEM2, 6, 1, 10, root / "s2_jitter", camera_pose_jitter=True),
+        "s1": generate_dataset(rig_of_system(SYSTEM1), str(SYSTEM1), "boxes", 2, 0, root / "s1"),
+        "s1_again": generate_dataset(rig_of_system(SYSTEM1), str(SYSTEM1), "boxes", 2, 0, root / "s1_again"),
+        "s2": generate_dataset(rig_of_system(SYSTEM2), str(SYSTEM2), 6, 2, 10, root / "s2"),
+        "s2_unseen": generate_dataset(rig_of_system(SYSTEM2), str(SYSTEM2), 2, 1, 20, root / "s2_unseen"),
+        "s2_jitter": generate_dataset(rig_of_system(SYSTEM2), str(SYSTEM2), 6, 1, 10, root / "s2_jitter", camera_pose_jitter=True),
     }
 
 
@@ -184,11 +185,11 @@ def test_pose_jitter_moves_the_view_but_keeps_geometry(sets):
 def test_bad_arguments_are_refused(tmp_path, sets):
     for kind in (7, 0, True, "box"):
         with pytest.raises(ValueError, match="dataset kind"):
-            generate_dataset(SYSTEM2, kind, 1, 0, tmp_path / "x")
+            generate_dataset(rig_of_system(SYSTEM2), str(SYSTEM2), kind, 1, 0, tmp_path / "x")
     with pytest.raises(ValueError, match="n_scenes"):
-        generate_dataset(SYSTEM2, "boxes", 0, 0, tmp_path / "x")
+        generate_dataset(rig_of_system(SYSTEM2), str(SYSTEM2), "boxes", 0, 0, tmp_path / "x")
     with pytest.raises(FileExistsError, match="already holds a dataset"):
-        generate_dataset(SYSTEM2, "boxes", 1, 0, sets["s2"])
+        generate_dataset(rig_of_system(SYSTEM2), str(SYSTEM2), "boxes", 1, 0, sets["s2"])
     assert not (tmp_path / "x").exists()
 
 

@@ -21,7 +21,8 @@ from perception.scoring import grasp_order
 from perception.types import PerceptionParams, PointCloud
 from simulators.camera_twin import SimCamera
 from simulators.context import SimContext
-from simulators.dataset import render_scene, rig_of_system
+from cell.wiring import capture_rig_of_system as rig_of_system
+from simulators.dataset import render_scene
 from simulators.scenarios import make_world
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

@@ -1,0 +1,108 @@
+"""`cell eval segmentation` and `cell bench perception`: detectors on camera-twin scenes.
+
+Test scenes use world seeds from 200000 up by default, so they never meet the training
+(0..) or validation (100000..) sets of configs/perception/boxes.yaml.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cell.config import SystemConfig, load_system
+from cell.wiring import T_base_cam_of, build_detector, capture_rig_of_system, pick_area_of
+from perception.deproject import frame_to_cloud
+from perception.evaluation import evaluate, recognition_rate
+from perception.types import PointCloud
+
+TEST_SEED = 200000
+CONFIGS_DIR = Path("configs")
+
+
+def system_of_camera(camera: str) -> Path:
+    """A system file that uses camera model `camera` (or `camera` itself when it is a file)."""
+    path = Path(camera)
+    if path.suffix in (".yaml", ".yml"):
+        return path
+    found = []
+    for system in sorted(CONFIGS_DIR.glob("system*.yaml")):
+        cfg = load_system(system)
+        if cfg.camera.model == camera:
+            return system
+        found.append(cfg.camera.model)
+    raise ValueError(f"no system file in {CONFIGS_DIR}/ uses camera {camera!r} (cameras there: "
+                     f"{', '.join(found) or 'none'}); pass a system yaml instead")
+
+
+def _scenes(cfg_path: Path, scenario, n_scenes: int, seed: int):
+    from simulators.dataset import render_scene, world_of
+
+    rig = capture_rig_of_system(cfg_path)
+    for i in range(n_scenes):
+        yield render_scene(world_of(scenario, seed + i), rig, seed + i)
+
+
+def eval_segmentation(cfg_path: Path, method: str | None, scenario, n_scenes: int,
+                      seed: int = TEST_SEED, checkpoint: str | None = None) -> dict:
+    """Class-agnostic AP / AP50 / AP25 (ScanNet protocol) and recognition rate of one
+    detector on `n_scenes` fresh scenes of `scenario` seen by the system's camera twin."""
+    cfg = load_system(cfg_path)
+    detector = build_detector(cfg, method=method, checkpoint=checkpoint)
+    area = pick_area_of(cfg)
+    p = cfg.system.perception
+    results, times, n_objects = [], [], 0
+    for scene in _scenes(cfg_path, scenario, n_scenes, seed):
+        cloud = PointCloud(scene["xyz"].astype(np.float64))
+        t0 = time.perf_counter()
+        instances = detector.detect(cloud, area.min_m, area.max_m)
+        times.append((time.perf_counter() - t0) * 1e3)
+        gt = scene["instance"].astype(np.int64)
+        ids, counts = np.unique(gt[gt >= 0], return_counts=True)
+        n_objects += int(np.count_nonzero(counts >= p.n_theta))
+        results.append((gt, [i.point_idx for i in instances], [i.score for i in instances]))
+    ap = evaluate(results, min_points=p.n_theta)
+    return {
+        "method": method or p.method, "camera": cfg.camera.model, "scenario": scenario,
+        "seed": seed, "n_scenes": n_scenes, "n_objects": n_objects,
+        "AP": round(100 * ap["AP"], 2), "AP50": round(100 * ap["AP50"], 2),
+        "AP25": round(100 * ap["AP25"], 2),
+        "recognition_rate": round(100 * recognition_rate(results, p.c_theta, min_points=p.n_theta), 2),
+        "ms_per_scene": round(float(np.mean(times)), 1),
+    }
+
+
+def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: int = TEST_SEED,
+                     checkpoint: str | None = None) -> dict:
+    """p50/p95 wall time per perception stage over fixed camera-twin frames of scenarios
+    1–6 (full-resolution depth → instances)."""
+    from simulators.camera_twin import SimCamera
+    from simulators.context import SimContext
+    from simulators.scenarios import make_world
+    from cell.wiring import camera_spec_of
+
+    cfg: SystemConfig = load_system(cfg_path)
+    detector = build_detector(cfg, method=method, checkpoint=checkpoint)
+    area = pick_area_of(cfg)
+    T_base_cam = T_base_cam_of(cfg)
+    stages: dict[str, list[float]] = {}
+    for i in range(n_frames):
+        world = make_world(1 + i % 6, seed + i)
+        with SimCamera(camera_spec_of(cfg), T_base_cam, {}, SimContext(world, seed=seed + i)) as cam:
+            frame = cam.capture()
+        t0 = time.perf_counter()
+        cloud = frame_to_cloud(frame.depth_m, frame.K, T_base_cam, frame.color)
+        t1 = time.perf_counter()
+        detector.detect(cloud, area.min_m, area.max_m)
+        t2 = time.perf_counter()
+        timings = {"deproject": (t1 - t0) * 1e3, **getattr(detector, "last_timings_ms", {}),
+                   "total": (t2 - t0) * 1e3}
+        for k, v in timings.items():
+            stages.setdefault(k, []).append(v)
+    return {
+        "method": method or cfg.system.perception.method, "camera": cfg.camera.model,
+        "frames": n_frames,
+        "stages_ms": {k: {"p50": round(float(np.percentile(v, 50)), 1),
+                          "p95": round(float(np.percentile(v, 95)), 1)} for k, v in stages.items()},
+    }
