@@ -3,7 +3,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 SETUP_STAMP := $(VENV)/.cdrgp-installed
 
-.PHONY: setup demo test test-fast clean
+.PHONY: setup demo test test-fast model clean
 
 $(SETUP_STAMP): pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
@@ -19,6 +19,13 @@ test: $(SETUP_STAMP)
 
 test-fast: $(SETUP_STAMP)
 	$(PY) -m pytest -q -m "not integration"
+
+# Regenerate the AiNSTEC boxes sets and retrain models/boxes/policy.pt (~35 min on 2 cores).
+model: $(SETUP_STAMP)
+	$(VENV)/bin/cell dataset generate --camera ainstec_pro_l_200 --scenes 400 --seed 0 --out data/boxes/train
+	$(VENV)/bin/cell dataset generate --camera ainstec_pro_l_200 --scenes 40 --seed 100000 --out data/boxes/val
+	$(VENV)/bin/cell train --config configs/perception/boxes.yaml
+	cp runs/perception/boxes/model.pt models/boxes/policy.pt
 
 clean:
 	rm -rf runs .pytest_cache

@@ -154,6 +154,18 @@ def cmd_eval_segmentation(args) -> int:
     return EXIT_OK
 
 
+def cmd_eval_table(args) -> int:
+    from cell.evaluate import TEST_SEED, eval_table
+
+    for camera in args.camera:
+        if _system_for(camera) is None:
+            return EXIT_CONFIG
+    rows = eval_table(args.camera, [_kind(s) for s in args.scenarios.split(",")], args.method,
+                      args.scenes, TEST_SEED if args.seed is None else args.seed, args.checkpoint)
+    print(json.dumps(rows, indent=None if args.json else 1))
+    return EXIT_OK
+
+
 def cmd_bench_perception(args) -> int:
     from cell.evaluate import bench_perception
 
@@ -235,6 +247,15 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--checkpoint", help="network weights (default: the system's)")
     es.add_argument("--json", action="store_true", help="one JSON object")
     es.set_defaults(func=cmd_eval_segmentation)
+    et = esub.add_parser("table", help="methods x cameras x scenarios on shared scenes (JSON rows)")
+    et.add_argument("--method", nargs="+", choices=METHODS, default=list(METHODS))
+    et.add_argument("--camera", nargs="+", default=["ainstec_pro_l_200", "realsense_d455"])
+    et.add_argument("--scenarios", default="1,2,3,4,5,6")
+    et.add_argument("--scenes", type=int, default=20)
+    et.add_argument("--seed", type=int, help="first world seed (default 200000)")
+    et.add_argument("--checkpoint", help="network weights (default: the systems')")
+    et.add_argument("--json", action="store_true", help="one-line JSON")
+    et.set_defaults(func=cmd_eval_table)
 
     sc = sub.add_parser("scenarios", help="list the simulated scenarios")
     sc.set_defaults(func=cmd_scenarios)

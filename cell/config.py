@@ -368,6 +368,14 @@ def load_system(path: str | Path) -> SystemConfig:
         if devices[key] is not None and devices[key].model != name:
             problems.append(Problem(str(dev_path), f"{key}.model", _short(name) + " (the file's name)", _short(devices[key].model)))
 
+    if system is not None and system.perception.method != "baseline":
+        ref = system.perception.checkpoint
+        if ref is None:
+            problems.append(Problem(str(path), "perception.checkpoint",
+                                    f"network weights for method {system.perception.method!r}", "nothing"))
+        elif not (configs_root(path) / ref).is_file():
+            problems.append(Problem(str(path), "perception.checkpoint", "an existing file (relative "
+                                    "to the system file)", f"{ref!r}, which does not exist"))
     if problems or system is None:
         raise ConfigError(problems)
     return SystemConfig(path, system, devices["robot"], devices["camera"], devices["gripper"])

@@ -106,3 +106,52 @@ def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: in
         "stages_ms": {k: {"p50": round(float(np.percentile(v, 50)), 1),
                           "p95": round(float(np.percentile(v, 95)), 1)} for k, v in stages.items()},
     }
+
+
+def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes: int,
+               seed: int = TEST_SEED, checkpoint: str | None = None) -> list[dict]:
+    """Every method on the same rendered scenes: methods × cameras × scenarios, one row
+    each (fields as `eval_segmentation`). Each scene is rendered once for all methods."""
+    from perception.nn import PolicyNet
+    from perception.policy import PolicyDetector
+    from perception.baseline import BaselineDetector
+    from perception.types import PerceptionParams
+    from cell.wiring import checkpoint_path
+
+    rows = []
+    for camera in cameras:
+        cfg_path = system_of_camera(camera)
+        cfg = load_system(cfg_path)
+        p = cfg.system.perception
+        params = PerceptionParams(**p.model_dump(exclude={"method", "checkpoint"}))
+        net = None
+        if any(m != "baseline" for m in methods):
+            net = PolicyNet.load(checkpoint_path(cfg, checkpoint))
+        detectors = {m: BaselineDetector(params) if m == "baseline" else PolicyDetector(net, params, m)
+                     for m in methods}
+        area = pick_area_of(cfg)
+        for scenario in scenarios:
+            results = {m: [] for m in methods}
+            times = {m: [] for m in methods}
+            n_objects = 0
+            for scene in _scenes(cfg_path, scenario, n_scenes, seed):
+                cloud = PointCloud(scene["xyz"].astype(np.float64))
+                gt = scene["instance"].astype(np.int64)
+                _, counts = np.unique(gt[gt >= 0], return_counts=True)
+                n_objects += int(np.count_nonzero(counts >= p.n_theta))
+                for m, det in detectors.items():
+                    t0 = time.perf_counter()
+                    instances = det.detect(cloud, area.min_m, area.max_m)
+                    times[m].append((time.perf_counter() - t0) * 1e3)
+                    results[m].append((gt, [i.point_idx for i in instances], [i.score for i in instances]))
+            for m in methods:
+                ap = evaluate(results[m], min_points=p.n_theta)
+                rows.append({
+                    "method": m, "camera": cfg.camera.model, "scenario": scenario, "seed": seed,
+                    "n_scenes": n_scenes, "n_objects": n_objects,
+                    "AP": round(100 * ap["AP"], 2), "AP50": round(100 * ap["AP50"], 2),
+                    "AP25": round(100 * ap["AP25"], 2),
+                    "recognition_rate": round(100 * recognition_rate(results[m], p.c_theta, min_points=p.n_theta), 2),
+                    "ms_per_scene": round(float(np.mean(times[m])), 1),
+                })
+    return rows

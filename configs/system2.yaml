@@ -31,13 +31,14 @@ place:  # TCP position where a grasped object is released, and the bin it drops 
   bin_min: [0.12, -0.55, -0.05]
   bin_max: [0.38, -0.29, 0.30]
 perception:
-  method: baseline
+  method: pointgroup  # SSGC-Seg + PointGroup geo-clustering + ScoreNet‡ (README: why not cdrgp yet)
+  checkpoint: ../models/boxes/policy.pt  # trained on AiNSTEC boxes only (models/boxes/MODEL_CARD.md)
   voxel_size_m: 0.005
   n_theta: 60
   alpha: 0.3
   c_theta: 0.5
   d_theta: 2
-  height_ref_m: 0.03
+  height_ref_m: 0.02
   cluster_radius_m: 0.01
   plane_distance_m: 0.004
 motion:

@@ -45,6 +45,21 @@ def crop_to_box(p_base: np.ndarray, box_min_m: np.ndarray, box_max_m: np.ndarray
     return np.flatnonzero(inside)
 
 
+def crop_cloud(cloud: PointCloud, box_min_m, box_max_m) -> tuple[np.ndarray, np.ndarray]:
+    """The cloud's checked (N, 3) points and the indices of those inside the box; a clear
+    error for a bad box or when nothing lies inside."""
+    p = checked_points(cloud.p_base, 3, "cloud.p_base")
+    box_min = np.asarray(box_min_m, dtype=float)
+    box_max = np.asarray(box_max_m, dtype=float)
+    if box_min.shape != (3,) or box_max.shape != (3,) or not np.all(box_min < box_max):
+        raise InvalidInput(f"workspace box must be two (3,) corners with min < max, got "
+                           f"{box_min} and {box_max}")
+    idx_crop = crop_to_box(p, box_min, box_max)
+    if len(idx_crop) == 0:
+        raise EmptyCloud(f"none of the {len(p)} points lies inside the workspace box")
+    return p, idx_crop
+
+
 def group_means(group_of_point: np.ndarray, p: np.ndarray) -> np.ndarray:
     """(G, 3) mean of the points of each group 0..G−1 (every group non-empty)."""
     counts = np.bincount(group_of_point)
@@ -162,17 +177,9 @@ class BaselineDetector:
 
     def detect(self, cloud: PointCloud, workspace_min_m: np.ndarray,
                workspace_max_m: np.ndarray) -> list[Instance]:
-        p = checked_points(cloud.p_base, 3, "cloud.p_base")
-        box_min = np.asarray(workspace_min_m, dtype=float)
-        box_max = np.asarray(workspace_max_m, dtype=float)
-        if box_min.shape != (3,) or box_max.shape != (3,) or not np.all(box_min < box_max):
-            raise InvalidInput(f"workspace box must be two (3,) corners with min < max, got "
-                               f"{box_min} and {box_max}")
         # Crop before voxelising: the workspace is a fraction of the view, and every later
         # step scales with the number of points.
-        idx_crop = crop_to_box(p, box_min, box_max)
-        if len(idx_crop) == 0:
-            raise EmptyCloud(f"none of the {len(p)} points lies inside the workspace box")
+        p, idx_crop = crop_cloud(cloud, workspace_min_m, workspace_max_m)
         p_crop = p[idx_crop]
         d = self.params.plane_distance_m
         centroids, voxel_of_point, column_of_voxel = voxel_downsample(

@@ -25,12 +25,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from perception.baseline import (REFINE_SAMPLE, crop_to_box, fit_table_plane, refine_plane,
+from perception.baseline import (REFINE_SAMPLE, crop_cloud, fit_table_plane, refine_plane,
                                  voxel_downsample)
 from perception.clustering import (closed_set_pbnet, closed_set_pointgroup, pbnet_cluster,
                                    pointgroup_cluster, proposals_of)
 from perception.contact import cdrgp_cluster
-from perception.errors import EmptyCloud, InvalidInput, PlaneNotFound, checked_points
+from perception.errors import InvalidInput, PlaneNotFound, checked_points
 from perception.scoring import height_score, scorenet_ddagger
 from perception.ssgc import foreground_mask
 from perception.types import Instance, PerceptionParams, PointCloud, TablePlane
@@ -71,10 +71,11 @@ class PolicyDetector:
 
     Proposals are sets of 0.005 m voxels; `Instance.point_idx` lists the points of the
     cloud given to `detect()` that fall in those voxels, `n_points` counts them and
-    `center_base` is their mean (the paper's C_i). N_θ of eq. 5 is applied to the VOXEL
-    count: a camera that samples a surface five times denser must not make a fragment
-    five times more credible (the paper's cross-device aim; the AP evaluation counts
-    voxels too). H_m is measured from the table plane fitted to the background voxels.
+    `center_base` is their mean (the paper's C_i). N_θ of eq. 5 is applied to those cloud
+    points, as the paper counts N^I_map (on a voxelised cloud, as in `cell eval`, that is
+    the voxel count). Counting voxels on a raw cloud instead made 25 mm cubes (< 60 voxels
+    once the mask trims their edges) score −1, so the cell never picked them.
+    H_m is measured from the table plane fitted to the background voxels.
     Every instance is returned, fragments with SC = −1 included, best SC first.
     `last_timings_ms` holds the wall time of each stage of the latest call (STAGES; "table"
     is the plane fit for H_m, "network" includes eq. 1–2) and their "total"."""
@@ -110,15 +111,7 @@ class PolicyDetector:
             timings[stage] = (now - clock) * 1e3
             clock = now
 
-        p = checked_points(cloud.p_base, 3, "cloud.p_base")
-        box_min = np.asarray(workspace_min_m, dtype=float)
-        box_max = np.asarray(workspace_max_m, dtype=float)
-        if box_min.shape != (3,) or box_max.shape != (3,) or not np.all(box_min < box_max):
-            raise InvalidInput(f"workspace box must be two (3,) corners with min < max, got "
-                               f"{box_min} and {box_max}")
-        idx_crop = crop_to_box(p, box_min, box_max)
-        if len(idx_crop) == 0:
-            raise EmptyCloud(f"none of the {len(p)} points lies inside the workspace box")
+        p, idx_crop = crop_cloud(cloud, workspace_min_m, workspace_max_m)
         p_crop = p[idx_crop]
         lap("crop")
         voxels, voxel_of_point, _ = voxel_downsample(p_crop, self.params.voxel_size_m)
@@ -208,7 +201,7 @@ class PolicyDetector:
             point_idx = np.sort(idx_crop[order[np.repeat(starts[vox], lengths) + within]])
             pts = p[point_idx]
             h_m = height_score(pts, self._plane, P.height_ref_m)
-            sc = scorenet_ddagger(len(vox), float(s_f[k]), h_m, P.n_theta, P.alpha)
+            sc = scorenet_ddagger(len(point_idx), float(s_f[k]), h_m, P.n_theta, P.alpha)
             scored.append((sc, point_idx, pts.mean(axis=0), float(s_f[k]), h_m))
         scored.sort(key=lambda r: -r[0])
         return [Instance(instance_id=i, point_idx=idx, center_base=c, score=sc, s_f=sf, h_m=h,

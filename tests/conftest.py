@@ -12,4 +12,5 @@ def config_copy(tmp_path: Path) -> Path:
     """A writable copy of configs/ so a test can break one file."""
     dst = tmp_path / "configs"
     shutil.copytree(CONFIGS, dst)
+    shutil.copytree(REPO / "models", tmp_path / "models")  # the systems' network weights
     return dst

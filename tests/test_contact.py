@@ -19,7 +19,8 @@ from perception.contact import (UP, cdrgp_cluster, estimate_normals, mean_shift_
 from perception.errors import InvalidInput
 from perception.evaluation.ap import evaluate
 from perception.types import PerceptionParams
-from simulators.dataset import render_scene, rig_of_system
+from cell.wiring import capture_rig_of_system as rig_of_system
+from simulators.dataset import render_scene
 from simulators.scenarios import make_world
 from test_clustering import box_surface, same_partition
 

@@ -1,6 +1,9 @@
 # PolicyNet training (perception/nn/train.py) on the AiNSTEC "boxes" set: the seen blocks
 # only, one camera only (the paper's protocol; other cameras are for transfer tests).
-#   python -m perception.nn.train configs/perception/boxes.yaml [--resume]
+# Reproduce models/boxes/policy.pt (`make model` runs these three):
+#   cell dataset generate --camera ainstec_pro_l_200 --scenes 400 --seed 0 --out data/boxes/train
+#   cell dataset generate --camera ainstec_pro_l_200 --scenes 40 --seed 100000 --out data/boxes/val
+#   cell train --config configs/perception/boxes.yaml [--resume]
 # Relative paths are relative to the working directory (run from the repository root).
 data:
   train_dir: data/boxes/train   # cdrgp-boxes-v1 sets (docs/PERCEPTION_CONTRACTS.md),
