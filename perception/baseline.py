@@ -152,7 +152,19 @@ def euclidean_clusters(p: np.ndarray, radius_m: float) -> np.ndarray:
     return connected_components(graph, directed=False)[1]
 
 
-class BaselineDetector:
+class TablePlaneMemory:
+    """Detectors remember the table plane of their latest `detect()` (grasp height, H_m)."""
+
+    _plane: TablePlane | None = None
+
+    def table_plane(self) -> TablePlane:
+        """The table plane fitted by the latest `detect()`."""
+        if self._plane is None:
+            raise PlaneNotFound("no table plane yet: detect() has not run successfully")
+        return self._plane
+
+
+class BaselineDetector(TablePlaneMemory):
     """`Detector` (perception.types) built from table removal and Euclidean clustering.
 
     Every instance is returned, including fragments with fewer than N_θ points, which carry
@@ -168,12 +180,6 @@ class BaselineDetector:
         self.params = params
         self.seed = seed
         self._plane: TablePlane | None = None
-
-    def table_plane(self) -> TablePlane:
-        """The table plane fitted by the latest `detect()`."""
-        if self._plane is None:
-            raise PlaneNotFound("no table plane yet: detect() has not run successfully")
-        return self._plane
 
     def detect(self, cloud: PointCloud, workspace_min_m: np.ndarray,
                workspace_max_m: np.ndarray) -> list[Instance]:

@@ -25,7 +25,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from perception.baseline import (REFINE_SAMPLE, crop_cloud, fit_table_plane, refine_plane,
+from perception.baseline import (REFINE_SAMPLE, TablePlaneMemory, crop_cloud, fit_table_plane, refine_plane,
                                  voxel_downsample)
 from perception.clustering import (closed_set_pbnet, closed_set_pointgroup, pbnet_cluster,
                                    pointgroup_cluster, proposals_of)
@@ -66,7 +66,7 @@ def _nms(proposals: list[np.ndarray], s_f: np.ndarray, n: int,
     return kept
 
 
-class PolicyDetector:
+class PolicyDetector(TablePlaneMemory):
     """`Detector` (perception.types) of the paper's policy.
 
     Proposals are sets of 0.005 m voxels; `Instance.point_idx` lists the points of the
@@ -93,12 +93,6 @@ class PolicyDetector:
         self.net, self.params, self.method, self.seed = net, params, method, seed
         self.last_timings_ms: dict[str, float] = {}
         self._plane: TablePlane | None = None
-
-    def table_plane(self) -> TablePlane:
-        """The table plane fitted by the latest `detect()`."""
-        if self._plane is None:
-            raise PlaneNotFound("no table plane yet: detect() has not run successfully")
-        return self._plane
 
     def detect(self, cloud: PointCloud, workspace_min_m: np.ndarray,
                workspace_max_m: np.ndarray) -> list[Instance]:
