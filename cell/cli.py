@@ -185,6 +185,13 @@ def cmd_scenarios(args) -> int:
     return EXIT_OK
 
 
+def _detector_args(p: argparse.ArgumentParser) -> None:
+    """--camera / --method / --checkpoint: which system's camera and which detector."""
+    p.add_argument("--camera", required=True, help="camera model (or a system yaml)")
+    p.add_argument("--method", choices=METHODS, help="detector (default: the system's)")
+    p.add_argument("--checkpoint", help="network weights (default: the system's)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cell", description="cdrgp robotic picking cell")
     sub = p.add_subparsers(dest="command", required=True)
@@ -213,9 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--compact", action="store_true", help="one-line JSON")
     bs.set_defaults(func=cmd_bench)
     bp = bsub.add_parser("perception", help="per-stage perception timings (p50/p95 ms)")
-    bp.add_argument("--camera", required=True, help="camera model (or a system yaml)")
-    bp.add_argument("--method", choices=METHODS, help="detector (default: the system's)")
-    bp.add_argument("--checkpoint", help="network weights (default: the system's)")
+    _detector_args(bp)
     bp.add_argument("--frames", type=int, default=12)
     bp.add_argument("--json", action="store_true", help="one-line JSON")
     bp.set_defaults(func=cmd_bench_perception)
@@ -239,12 +244,10 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="evaluations that print figures")
     esub = e.add_subparsers(dest="eval", required=True)
     es = esub.add_parser("segmentation", help="class-agnostic AP/AP50/AP25 (ScanNet protocol)")
-    es.add_argument("--method", choices=METHODS, help="detector (default: the system's)")
-    es.add_argument("--camera", required=True, help="camera model (or a system yaml)")
+    _detector_args(es)
     es.add_argument("--scenario", default="1", help="1-6, or boxes")
     es.add_argument("--scenes", type=int, default=50)
     es.add_argument("--seed", type=int, help="first world seed (default 200000: never trained on)")
-    es.add_argument("--checkpoint", help="network weights (default: the system's)")
     es.add_argument("--json", action="store_true", help="one JSON object")
     es.set_defaults(func=cmd_eval_segmentation)
     et = esub.add_parser("table", help="methods x cameras x scenarios on shared scenes (JSON rows)")

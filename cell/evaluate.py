@@ -47,30 +47,9 @@ def _scenes(cfg_path: Path, scenario, n_scenes: int, seed: int):
 def eval_segmentation(cfg_path: Path, method: str | None, scenario, n_scenes: int,
                       seed: int = TEST_SEED, checkpoint: str | None = None) -> dict:
     """Class-agnostic AP / AP50 / AP25 (ScanNet protocol) and recognition rate of one
-    detector on `n_scenes` fresh scenes of `scenario` seen by the system's camera twin."""
-    cfg = load_system(cfg_path)
-    detector = build_detector(cfg, method=method, checkpoint=checkpoint)
-    area = pick_area_of(cfg)
-    p = cfg.system.perception
-    results, times, n_objects = [], [], 0
-    for scene in _scenes(cfg_path, scenario, n_scenes, seed):
-        cloud = PointCloud(scene["xyz"].astype(np.float64))
-        t0 = time.perf_counter()
-        instances = detector.detect(cloud, area.min_m, area.max_m)
-        times.append((time.perf_counter() - t0) * 1e3)
-        gt = scene["instance"].astype(np.int64)
-        ids, counts = np.unique(gt[gt >= 0], return_counts=True)
-        n_objects += int(np.count_nonzero(counts >= p.n_theta))
-        results.append((gt, [i.point_idx for i in instances], [i.score for i in instances]))
-    ap = evaluate(results, min_points=p.n_theta)
-    return {
-        "method": method or p.method, "camera": cfg.camera.model, "scenario": scenario,
-        "seed": seed, "n_scenes": n_scenes, "n_objects": n_objects,
-        "AP": round(100 * ap["AP"], 2), "AP50": round(100 * ap["AP50"], 2),
-        "AP25": round(100 * ap["AP25"], 2),
-        "recognition_rate": round(100 * recognition_rate(results, p.c_theta, min_points=p.n_theta), 2),
-        "ms_per_scene": round(float(np.mean(times)), 1),
-    }
+    detector (default: the system's) on `n_scenes` fresh scenes of `scenario`."""
+    method = method or load_system(cfg_path).system.perception.method
+    return eval_table([str(cfg_path)], [scenario], [method], n_scenes, seed, checkpoint)[0]
 
 
 def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: int = TEST_SEED,
