@@ -9,6 +9,7 @@ from __future__ import annotations
 import abc
 import enum
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -175,6 +176,15 @@ class Arm(Device):
         """Stop at once and latch ESTOP until clear_fault(); drivers override with the
         vendor's e-stop command."""
         self.stop()
+
+
+@runtime_checkable
+class ToolIO(Protocol):
+    """Digital I/O at the arm's tool flange (a pneumatic or electric gripper wired to it)."""
+
+    def set_tool_output(self, index: int, on: bool, timeout_s: float = 1.0) -> None: ...
+
+    def get_tool_input(self, index: int, timeout_s: float = 1.0) -> bool: ...
 
 
 # ---------------------------------------------------------------- grippers

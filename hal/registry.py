@@ -21,6 +21,14 @@ _BUILTIN_MODULES = {
     ("camera", "sim"): "simulators.camera_twin",
     ("arm", "sim"): "simulators.arm_twin",
     ("gripper", "sim"): "simulators.gripper_twin",
+    ("arm", "elite"): "hal.arms.elite",
+    ("arm", "dobot"): "hal.arms.dobot",
+    ("camera", "realsense"): "hal.cameras.realsense",
+    ("camera", "ainstec"): "hal.cameras.ainstec",
+    ("camera", "replay"): "hal.cameras.replay",
+    ("gripper", "robotiq_modbus"): "hal.grippers.robotiq",
+    ("gripper", "dh_modbus"): "hal.grippers.dh",
+    ("gripper", "tool_io"): "hal.grippers.tool_io",
 }
 
 _registry: dict[tuple[str, str], type] = {}
