@@ -1,33 +1,34 @@
 """Method `cdrgp` (beyond the paper): split geometric clusters that hold several touching
 objects, without retraining for a new camera.
 
-Distance and density clustering (perception.clustering) merge blocks standing side by side
-(gaps < 1 mm). `cdrgp_cluster` starts from the PBNet clusters and splits each one with
+Distance and density clustering (perception.clustering) merge objects standing side by
+side or stacked (gaps < 1 mm). `cdrgp_cluster` starts from the PointGroup clusters (the
+PBNet density split loses the thin rims of bowls and mugs) and splits each one with
 instance cues that are not distance:
 
-- surface shape: normals (PCA of the k nearest voxels) → smooth patches by region growing
-  → LCCP merge (Stein et al., CVPR 2014): adjacent patches join only across a convex edge;
-  the crease where a taller block's side meets a lower block's top is concave, a height
-  step between parallel tops is a step, and both stay cut;
+- surface shape, always: normals (PCA of the k nearest voxels) → smooth patches by region
+  growing → LCCP merge (Stein et al., CVPR 2014): adjacent patches join only across a
+  convex edge; the crease where a taller block's side meets a lower block's top is
+  concave, a height step between parallel tops is a step, and both stay cut;
 - a shape prior: a planar patch that is not a rectangle but two (an L, a T, a notched
   rectangle: the coplanar faces of touching blocks of different sizes) is cut along the
   seam, and the two pieces never merge again;
-- predicted centres: the network's offsets o_i (point → instance centre). Points are
-  grouped by the mean-shift mode of their (neighbour-averaged) predicted centre p + o,
-  and two adjacent parts whose predicted centres disagree by more than `contact_veto_m`
-  never merge. This is the only cue that separates touching blocks whose union is itself
-  one flat rectangle (same height, aligned ends).
+- predicted centres, only where they can be right: the network's offsets o_i (point →
+  instance centre) group points by the mean-shift mode of their (neighbour-averaged)
+  predicted centre p + o, and adjacent parts whose predicted centres disagree by more
+  than `contact_veto_m` never merge. This is the only cue that separates touching blocks
+  whose union is itself one flat rectangle. But offsets are a closed-set cue — trained on
+  the seen blocks, they point at several block-sized "centres" on a mug, a bottle or a
+  snack box — so a shape segment is cut by them only when its top view can be a row of
+  seen blocks (`is_block_row`: sides within `contact_footprint_tol_m` of the training
+  classes' dimensions). Offsets that do not gather points at all (`offset_gain`, a
+  network on a camera it does not know) are ignored too.
 
-Offsets are trusted only where they work: in a cluster whose offsets do not carry the
-points most of the way to common centres (`offset_gain`, a network on a camera it does not
-know) they are ignored and the split is geometric. Where they are used, a mode split
-inside one object rejoins through the LCCP merge, because the parts' centres agree and the
-edge between them is flat or convex. So a clean object stays whole unless its own offsets
-point at two centres more than `contact_veto_m` apart.
-
-Measured (GT foreground, GT offsets + 7 mm noise, AP50 of perception.evaluation.ap, 40
-scenario-6 and 20 scenario-1 scenes per camera): touching blocks 0.996 (AiNSTEC) and 0.993
-(D455), blocks apart 1.00 on both; by shape alone 0.40 / 0.49 (PBNet: 0.27 / 0.26).
+Measured with the shipped network (`cell eval table`, README): unseen everyday objects stay
+whole (scenario 3 AP50 at PointGroup's level, where ungated offsets cut them to pieces),
+touching blocks split where shape or a block-row outline shows them. Known limit: groups of
+blocks in an L or in two rows whose outline is no block row stay merged when shape alone
+cannot cut them.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from perception.clustering import checked_offsets, pbnet_cluster, proposals_of
+from perception.clustering import checked_offsets, pointgroup_cluster, proposals_of
 from perception.errors import checked_points
 from perception.types import PerceptionParams
 
@@ -440,18 +441,85 @@ def split_touching(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
     return np.unique(_fill_from_nearest(p, labels), return_inverse=True)[1]
 
 
-def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None,
-                  params: PerceptionParams) -> np.ndarray:
-    """Method `cdrgp`: PBNet clusters (Alg. 1 lines 4–11, original coordinates), each split
-    into its touching objects by `split_touching`. Labels (N,), −1 = unclustered.
+def trimmed_extent(r: np.ndarray, tail: float = 0.01) -> np.ndarray:
+    """Side lengths of a point set from its `tail` and 1 − `tail` quantiles per axis: the
+    extreme points are depth noise and mixed pixels."""
+    lo, hi = np.quantile(r, [tail, 1.0 - tail], axis=0)
+    return hi - lo
+
+
+def is_block_row(p: np.ndarray, seen_sizes_m: np.ndarray, tol_m: float,
+                 min_fill: float) -> bool:
+    """Whether the top view of the points can be two or more seen blocks side by side:
+    within tol_m, the short side of the minimum-area rectangle matches a dimension of a
+    seen block and the long side the sum of two or more. A nearly square outline must also
+    be a rectangle (its convex hull filling `min_fill` of it; a disc fills π/4), or a
+    round object of a block's width would pass."""
+    dims = np.unique(np.asarray(seen_sizes_m, dtype=float))
+    if len(dims) == 0 or len(p) < 3:
+        return False
+    xy = p[:, :2] - p[:, :2].mean(axis=0)
+    r, _ = _min_area_frame(xy)
+    long, short = np.sort(trimmed_extent(r))[::-1]
+    if not np.any(np.abs(dims - short) <= tol_m):
+        return False
+    sums, rows = set(dims.tolist()), set()  # lengths of one block, of two or more
+    while True:
+        longer = {a + d for a in sums | rows for d in dims if a + d <= long + tol_m} - rows
+        if not longer:
+            break
+        rows |= longer
+    if not any(abs(length - long) <= tol_m for length in rows):
+        return False
+    if long - short >= dims[0] - tol_m:
+        return True
+    try:
+        hull_area = ConvexHull(xy).volume  # in 2-D, "volume" is the area
+    except QhullError:
+        return False
+    return bool(hull_area >= min_fill * long * short)
+
+
+def _gated_offset_split(p: np.ndarray, geometric: np.ndarray, with_offsets: np.ndarray,
+                        seen_sizes_m: np.ndarray, params: PerceptionParams) -> np.ndarray:
+    """Offsets are a closed-set cue: the network was trained to point at the centres of
+    seen blocks only, and on an unseen object (a mug, a snack box) they point at several
+    block-sized "centres". So a geometric segment is cut by its offsets only where it can
+    be a row of seen blocks (`is_block_row`, tolerance `contact_footprint_tol_m`); the
+    pieces' own outlines are no test, the offsets place the seam only roughly."""
+    out = geometric.copy()
+    next_label = int(geometric.max()) + 1
+    for g in np.unique(geometric):
+        members = np.flatnonzero(geometric == g)
+        sub = with_offsets[members]
+        pieces, counts = np.unique(sub, return_counts=True)
+        big = pieces[counts >= params.contact_min_part_points]
+        if len(big) < 2 or not is_block_row(p[members], seen_sizes_m,
+                                             params.contact_footprint_tol_m,
+                                             params.contact_row_min_fill):
+            continue
+        # Small pieces (seam strips) join their nearest big piece.
+        sub = _fill_from_nearest(p[members], np.where(np.isin(sub, big), sub, -1))
+        for k in big[1:]:
+            out[members[sub == k]] = next_label
+            next_label += 1
+    return np.unique(out, return_inverse=True)[1]
+
+
+def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None, params: PerceptionParams,
+                  seen_sizes_m: np.ndarray | None = None) -> np.ndarray:
+    """Method `cdrgp`: PointGroup clusters (original coordinates), each split into its
+    touching objects by `split_touching` — by surface shape always, by the network's
+    offsets where `_gated_offset_split` accepts them. Labels (N,), −1 = unclustered.
 
     `offset_m` (N, 3) are the network's point → centre offsets, or None to split by
-    surface shape alone."""
+    surface shape alone; `seen_sizes_m` (S, 3) the dimensions of the training classes
+    (without them offsets are never used)."""
     p = checked_points(p, 3, "foreground points")
     if offset_m is not None:
         offset_m = checked_offsets(offset_m, p)
-    labels = pbnet_cluster(p, params.pbnet_radius_m, params.d_theta,
-                           params.pbnet_min_fraction, params.pbnet_vote_radius_m)
+    seen = np.zeros((0, 3)) if seen_sizes_m is None else np.asarray(seen_sizes_m, dtype=float)
+    labels = pointgroup_cluster(p, params.pointgroup_radius_m, params.pointgroup_min_points)
     clustered = np.flatnonzero(labels >= 0)
     if len(clustered) == 0:
         return labels
@@ -462,9 +530,11 @@ def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None,
     n_used = 0
     for members in proposals_of(labels):
         local = position[members]
-        seg = split_touching(p[members], normals[local], curvature[local],
-                             offset_m[members] if offset_m is not None else None, params)
+        seg = split_touching(p[members], normals[local], curvature[local], None, params)
+        if offset_m is not None and len(seen):
+            cut = split_touching(p[members], normals[local], curvature[local], offset_m[members],
+                                 params)
+            seg = _gated_offset_split(p[members], seg, cut, seen, params)
         out[members] = seg + n_used
         n_used += int(seg.max()) + 1
     return out
-

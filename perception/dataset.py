@@ -23,6 +23,19 @@ FORMAT = "cdrgp-boxes-v1"
 CLASSES: tuple[str, ...] = ("background", "block_25x25x25", "block_50x25x25", "block_75x25x25",
                             "block_50x50x25", "block_50x25x50")
 BACKGROUND_CLASS = 0
+
+
+def class_sizes_m(classes: tuple[str, ...] = CLASSES) -> np.ndarray:
+    """(S, 3) dimensions in metres of the seen block classes, read from their names
+    ("block_<x>x<y>x<z>" in mm; the background and other names carry none)."""
+    sizes = []
+    for name in classes:
+        kind, _, dims = name.partition("_")
+        if kind == "block" and dims:
+            sizes.append([float(d) / 1000.0 for d in dims.split("x")])
+    return np.array(sizes, dtype=float).reshape(-1, 3)
+
+
 UNSEEN_LABEL = 255  # semantic label of objects of no training class (evaluation sets)
 BACKGROUND_INSTANCE = -1
 META_FILE = "meta.json"

@@ -30,6 +30,7 @@ from perception.baseline import (REFINE_SAMPLE, TablePlaneMemory, crop_cloud, fi
 from perception.clustering import (closed_set_pbnet, closed_set_pointgroup, pbnet_cluster,
                                    pointgroup_cluster, proposals_of)
 from perception.contact import cdrgp_cluster
+from perception.dataset import class_sizes_m
 from perception.errors import InvalidInput, PlaneNotFound, checked_points
 from perception.scoring import height_score, scorenet_ddagger
 from perception.ssgc import foreground_mask
@@ -155,7 +156,7 @@ class PolicyDetector(TablePlaneMemory):
             labels = pbnet_cluster(q, P.pbnet_radius_m, P.d_theta, P.pbnet_min_fraction,
                                    P.pbnet_vote_radius_m)
         else:
-            labels = cdrgp_cluster(q, offset_m[fg_idx], P)
+            labels = cdrgp_cluster(q, offset_m[fg_idx], P, class_sizes_m())
         return [fg_idx[members] for members in proposals_of(labels)]
 
     def _fit_table(self, p_crop: np.ndarray, voxels: np.ndarray, voxel_of_point: np.ndarray,

@@ -112,6 +112,10 @@ class PerceptionParams:
     # the way to a common centre (perception.contact.offset_gain); shorter ones (a network
     # that did not transfer to the camera) would cut clean objects into pieces.
     contact_min_offset_gain: float = 0.6
+    # Offsets split only segments whose top view can be a row of seen blocks: sides
+    # within this of block dimensions, a square one's convex hull filling this share of it.
+    contact_footprint_tol_m: float = 0.003
+    contact_row_min_fill: float = 0.9
     contact_min_edge_points: int = 3  # parts touching along fewer points meet at a corner
     # Shape prior (perception.contact.rectangle_cut) on planar patches (RMS distance to
     # their plane below contact_planar_rms_m): a patch filling at most

@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 
 from perception.clustering import pbnet_cluster, proposals_of
-from perception.contact import (UP, cdrgp_cluster, estimate_normals, mean_shift_modes,
-                                offset_gain, orient_normals, rectangle_cut, region_growing)
+from perception.contact import (UP, cdrgp_cluster, estimate_normals, is_block_row,
+                                mean_shift_modes, offset_gain, orient_normals, rectangle_cut,
+                                region_growing)
+from perception.dataset import class_sizes_m
 from perception.errors import InvalidInput
 from perception.evaluation.ap import evaluate
 from perception.types import PerceptionParams
@@ -26,6 +28,7 @@ from test_clustering import box_surface, same_partition
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 P = PerceptionParams()
+SEEN = class_sizes_m()  # the training classes' dimensions: offsets are trusted on rows of them
 NOISE_M = 0.007  # per-axis offset noise of the stand-in network
 
 
@@ -102,8 +105,42 @@ def test_coplanar_tops_need_the_offsets():
     # Geometry alone cannot see the seam of a flat rectangle (the known limit) ...
     assert len(set(cdrgp_cluster(COPLANAR, None, P))) == 1
     # ... the predicted centres, 25 mm apart, can.
-    labels = cdrgp_cluster(COPLANAR, offsets_to_centres(COPLANAR, COPLANAR_TRUTH, NOISE_M), P)
-    assert one_segment_per_object(labels, COPLANAR_TRUTH)
+    offsets = offsets_to_centres(COPLANAR, COPLANAR_TRUTH, NOISE_M)
+    assert one_segment_per_object(cdrgp_cluster(COPLANAR, offsets, P, SEEN), COPLANAR_TRUTH)
+    # Without the seen classes' sizes there is no telling a row of blocks from an unseen
+    # box the offsets cut in two, so offsets are not used.
+    assert len(set(cdrgp_cluster(COPLANAR, offsets, P))) == 1
+
+
+# An unseen 100 × 60 × 35 box (the snack box): the block-trained offsets point at two
+# "centres" on it, as they do on real unseen objects.
+SNACK = with_depth_noise(box_surface(0.0, 0.0, 0.10, 0.06, 0.035))
+SNACK_HALVES = (SNACK[:, 0] > 0).astype(int)
+
+
+def test_offsets_do_not_cut_an_unseen_object():
+    offsets = offsets_to_centres(SNACK, SNACK_HALVES, NOISE_M)
+    assert set(cdrgp_cluster(SNACK, offsets, P, SEEN)) == {0}
+
+
+def rectangle_grid(long_m: float, short_m: float) -> np.ndarray:
+    n = [int(round(x / 0.005)) + 1 for x in (long_m, short_m)]
+    g = np.stack(np.meshgrid(np.linspace(0, long_m, n[0]), np.linspace(0, short_m, n[1])), -1)
+    return np.c_[g.reshape(-1, 2), np.zeros(n[0] * n[1])]
+
+
+@pytest.mark.parametrize("long_m, short_m, row", [
+    (0.100, 0.025, True), (0.100, 0.050, True), (0.075, 0.025, True), (0.050, 0.050, True),
+    (0.100, 0.060, False), (0.080, 0.050, False), (0.060, 0.060, False), (0.125, 0.040, False)])
+def test_block_rows_are_told_from_other_outlines(long_m, short_m, row):
+    assert is_block_row(rectangle_grid(long_m, short_m), SEEN, P.contact_footprint_tol_m,
+                        P.contact_row_min_fill) is row
+
+
+def test_a_disc_of_block_width_is_no_block_row():
+    square = rectangle_grid(0.05, 0.05)
+    disc = square[np.linalg.norm(square[:, :2] - 0.025, axis=1) <= 0.025]
+    assert not is_block_row(disc, SEEN, P.contact_footprint_tol_m, P.contact_row_min_fill)
 
 
 # A 75 × 25 block with a 25 × 25 one against the middle of its long side, seen from
@@ -132,7 +169,7 @@ def test_coplanar_tops_of_different_sizes_split_by_shape_alone():
 def test_a_single_block_stays_whole(sigma_m, gain):
     truth = np.zeros(len(SINGLE), int)
     offsets = offsets_to_centres(SINGLE, truth, sigma_m, gain=gain)
-    assert set(cdrgp_cluster(SINGLE, offsets, P)) == {0}
+    assert set(cdrgp_cluster(SINGLE, offsets, P, SEEN)) == {0}
 
 
 def test_short_offsets_are_ignored_not_trusted():
@@ -140,7 +177,7 @@ def test_short_offsets_are_ignored_not_trusted():
     # points, so the split falls back to geometry: coplanar tops stay merged rather than
     # every block being cut into pieces.
     offsets = offsets_to_centres(COPLANAR, COPLANAR_TRUTH, 0.003, gain=0.4)
-    assert len(set(cdrgp_cluster(COPLANAR, offsets, P))) == 1
+    assert len(set(cdrgp_cluster(COPLANAR, offsets, P, SEEN))) == 1
 
 
 def test_offset_gain_measures_how_far_offsets_reach():
@@ -190,14 +227,18 @@ def pbnet(p, offsets):
 
 
 def cdrgp(p, offsets):
-    return cdrgp_cluster(p, offsets, P)
+    return cdrgp_cluster(p, offsets, P, SEEN)
 
 
 @pytest.mark.parametrize("system", [1, 2])
 def test_touching_blocks_are_split_on_both_cameras(system):
     seeds = range(4)
-    assert ap50(system, 6, seeds, pbnet) < 0.5
-    assert ap50(system, 6, seeds, cdrgp) >= 0.9
+    # Measured: pbnet 0.17 / 0.16, cdrgp 0.63 / 0.50 (System I / II). Offsets only cut
+    # segments whose outline is a row of seen blocks, so groups of blocks in an L, a T or
+    # two rows stay merged where their shape cannot tell them apart (README: open items).
+    assert ap50(system, 6, seeds, pbnet) < 0.3
+    assert ap50(system, 6, seeds, cdrgp) >= ap50(system, 6, seeds, pbnet) + 0.25
+    assert ap50(system, 1, seeds, cdrgp) == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("system", [1, 2])
