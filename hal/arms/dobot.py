@@ -1,0 +1,527 @@
+"""Dobot CR arm over the TCP/IP remote-control protocol V4 (wire formats in
+hal.arms.dobot_protocol): dashboard commands on port 29999, state from the 8 ms
+feedback stream on port 30004, read by a background thread.
+
+Trajectories run as CONTROLLER MOVES, not streamed servo points: the cell's trajectories
+are single rest-to-rest segments (motion.trajectory: plan_joint_move is a joint-space
+straight line, plan_linear_move a TCP straight line), so one controller move reproduces
+each with the vendor's own jerk-limited interpolator, without hard-real-time 8 ms
+streaming from Python. `_execute` sends
+  - one MovJ to the last sample when every sample lies within 1e-3 rad of the joint-space
+    chord, else
+  - one MovL to fk(last) when the TCP path is a straight line (≤ 1 mm, orientation
+    within 0.01 rad of the slerp), else
+  - a chain of MovJ through samples decimated so every skipped sample lies within
+    1e-3 rad of its chord.
+Speed: v = ceil(100 · T_full / T_planned), clamped to [1, speed_percent], where T_full is
+the duration the motion planner gives the same move(s) at the model's full limits (for
+MovL at `tcp_speed_at_100_m_s`), i.e. v assumes the controller slows a move uniformly
+in time (exact for the emulator, close for velocity-bound moves). SpeedFactor is set to
+100 on connect so v alone scales the move. A move is done when the feedback shows
+RobotMode 5 and CurrentCommandId has reached the id the last move command returned.
+
+Faults: RobotMode 9/11 seen mid-move → DeviceFault with the first GetErrorID alarm id
+(ESTOP when it is the e-stop alarm or this driver sent EmergencyStop); a dropped or
+garbled link mid-move → ConnectionLost / ProtocolError. Each latches FAULT/ESTOP until
+clear_fault() (reconnect, EmergencyStop(0) if we pressed it, Stop, ClearError,
+EnableRobot, then RobotMode must read 5). Outside a move a lost link is re-opened on the
+next call. Assumes the controller's user/tool frames are the robot base and the gripper
+TCP of the robot model (configs/robots/*.yaml kinematics.tcp).
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+import pinocchio as pin
+
+from hal.arms import dobot_protocol as dp
+from hal.base import Arm, ArmState, ArmStatus, MoveResult, ToolIO
+from hal.errors import (ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, ProtocolError,
+                        SafetyViolation)
+from hal.registry import register
+from motion.errors import MotionError
+from motion.robot import RobotModel
+from motion.safety import SafetyLimits
+from motion.trajectory import plan_joint_move, plan_linear_move
+from motion.types import JointTrajectory
+
+START_TOL_RAD = 1e-3  # a trajectory must start at the measured joints (like SimArm)
+JOINT_LINE_TOL_RAD = 1e-3
+TCP_LINE_TOL_M = 1e-3
+TCP_LINE_TOL_RAD = 1e-2
+STALE_FEEDBACK_S = 0.5  # no packet for this long = the stream is lost
+_BACKOFF_START_S, _BACKOFF_MAX_S = 0.1, 1.0
+
+
+def _chord_deviation(q: np.ndarray) -> float:
+    """Largest distance (rad, per joint) of the rows of q from the chord q[0] → q[-1]."""
+    d = q[-1] - q[0]
+    rel = q - q[0]
+    nn = float(d @ d)
+    s = np.zeros(len(q)) if nn < 1e-18 else np.clip(rel @ d / nn, 0.0, 1.0)
+    return float(np.max(np.abs(rel - s[:, None] * d)))
+
+
+def _decimate(q: np.ndarray, tol: float) -> list[int]:
+    """Indices of waypoints (last included, first excluded) such that every sample lies
+    within `tol` of the chord between consecutive waypoints."""
+    out, anchor, j = [], 0, 1
+    while j < len(q):
+        if j + 1 < len(q) and _chord_deviation(q[anchor:j + 2]) <= tol:
+            j += 1
+            continue
+        out.append(j)
+        anchor, j = j, j + 1
+    return out
+
+
+def _is_tcp_line(T: list[np.ndarray]) -> bool:
+    p = np.array([t[:3, 3] for t in T])
+    dp_ = p[-1] - p[0]
+    length2 = float(dp_ @ dp_)
+    w = pin.log3(T[0][:3, :3].T @ T[-1][:3, :3])
+    if length2 > 1e-12:
+        s = np.clip((p - p[0]) @ dp_ / length2, 0.0, 1.0)
+    else:
+        ww = float(w @ w)
+        if ww < 1e-12:
+            return False  # no TCP motion: let a joint move handle it
+        s = np.clip([pin.log3(T[0][:3, :3].T @ t[:3, :3]) @ w / ww for t in T], 0.0, 1.0)
+    if np.max(np.linalg.norm(p - (p[0] + s[:, None] * dp_), axis=1)) > TCP_LINE_TOL_M:
+        return False
+    for si, t in zip(s, T):
+        R_line = T[0][:3, :3] @ pin.exp3(si * w)
+        if np.linalg.norm(pin.log3(R_line.T @ t[:3, :3])) > TCP_LINE_TOL_RAD:
+            return False
+    return True
+
+
+@register("arm", "dobot")
+class DobotArm(Arm, ToolIO):
+    """Options: host (127.0.0.1), port (29999), feedback_port (30004), timeout_s (2.0,
+    per dashboard command), connect_timeout_s (5.0), speed_percent (100, cap on v),
+    tcp_speed_at_100_m_s (1.0)."""
+
+    def __init__(self, model: RobotModel, safety: SafetyLimits, options: dict, sim=None) -> None:
+        super().__init__(safety)
+        self.model = model
+        self.host = str(options.get("host", "127.0.0.1"))
+        self.port = int(options.get("port", dp.DASHBOARD_PORT))
+        self.feedback_port = int(options.get("feedback_port", dp.FEEDBACK_PORT))
+        self.timeout_s = float(options.get("timeout_s", 2.0))
+        self.connect_timeout_s = float(options.get("connect_timeout_s", 5.0))
+        self.speed_percent = int(options.get("speed_percent", 100))
+        self.tcp_speed_at_100_m_s = float(options.get("tcp_speed_at_100_m_s",
+                                                      dp.DEFAULT_TCP_SPEED_AT_100_M_S))
+        if not 1 <= self.speed_percent <= 100:
+            raise ValueError(f"speed_percent must be in [1, 100], got {self.speed_percent}")
+        self._cmd_lock = threading.Lock()  # one dashboard exchange at a time
+        self._dash: socket.socket | None = None
+        self._fb_sock: socket.socket | None = None
+        self._reader: threading.Thread | None = None
+        self._fb_cond = threading.Condition()
+        self._fb: dp.Feedback | None = None
+        self._fb_time = 0.0
+        self._fb_error: DeviceError | None = None
+        self._state_lock = threading.Lock()
+        self._state = ArmState.IDLE
+        self._error_code: int | None = None
+        self._message = ""
+        self._estop_sent = False
+        self._stop_event = threading.Event()
+
+    # ------------------------------------------------------------ links
+    def _connect(self, timeout_s: float) -> None:
+        self._open(max(timeout_s, 0.1))
+        reply = self._command("EnableRobot", check=False)
+        if reply.error_id != dp.ERR_OK:
+            # Connected but not ready: latch, so clear_fault() can be called.
+            self._latch_controller_fault(f"EnableRobot refused (ErrorID {reply.error_id})")
+        self._command("SpeedFactor", 100)
+
+    def _close(self) -> None:
+        self._drop_links()
+
+    def _open(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        if self._dash is None:
+            self._dash = self._open_socket(self.port, deadline)
+        if self._reader is None or not self._reader.is_alive():
+            self._fb_sock = self._open_socket(self.feedback_port, deadline)
+            with self._fb_cond:
+                self._fb, self._fb_error = None, None
+            self._reader = threading.Thread(target=self._read_feedback, args=(self._fb_sock,),
+                                            daemon=True, name="dobot-feedback")
+            self._reader.start()
+            self._feedback(max(0.05, deadline - time.monotonic()))
+
+    def _open_socket(self, port: int, deadline: float) -> socket.socket:
+        delay, last = _BACKOFF_START_S, None
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise DeviceTimeout(f"could not connect to Dobot at {self.host}:{port}: {last}")
+            try:
+                s = socket.create_connection((self.host, port), timeout=min(remaining, 1.0))
+                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                return s
+            except OSError as exc:
+                last = exc
+            time.sleep(min(delay, max(0.0, deadline - time.monotonic())))
+            delay = min(2 * delay, _BACKOFF_MAX_S)
+
+    def _drop_links(self) -> None:
+        for s in (self._dash, self._fb_sock):
+            if s is not None:
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+                s.close()
+        self._dash = self._fb_sock = None
+        if self._reader is not None and self._reader is not threading.current_thread():
+            self._reader.join(timeout=2.0)
+        self._reader = None
+
+    def _read_feedback(self, sock: socket.socket) -> None:
+        sock.settimeout(1.0)  # bounded reads; staleness is judged by the waiters
+        buf = b""
+        while True:
+            try:
+                chunk = sock.recv(dp.PACKET_SIZE - len(buf))
+            except socket.timeout:
+                continue
+            except OSError as exc:
+                self._feedback_failed(ConnectionLost(f"Dobot feedback {self.host}:"
+                                                     f"{self.feedback_port} failed: {exc}"))
+                return
+            if not chunk:
+                self._feedback_failed(ConnectionLost(
+                    f"Dobot feedback {self.host}:{self.feedback_port} closed by the controller"))
+                return
+            buf += chunk
+            if len(buf) < dp.PACKET_SIZE:
+                continue
+            try:
+                fb = dp.unpack_feedback(buf)
+            except ProtocolError as exc:
+                self._feedback_failed(exc)
+                return
+            buf = b""
+            with self._fb_cond:
+                self._fb, self._fb_time = fb, time.monotonic()
+                self._fb_cond.notify_all()
+
+    def _feedback_failed(self, exc: DeviceError) -> None:
+        with self._fb_cond:
+            self._fb_error = exc
+            self._fb_cond.notify_all()
+
+    def _feedback(self, timeout_s: float, newer_than: float = 0.0) -> dp.Feedback:
+        """A fresh packet (received after `newer_than`, and < STALE_FEEDBACK_S old)."""
+        deadline = time.monotonic() + timeout_s
+        with self._fb_cond:
+            while True:
+                if self._fb_error is not None:
+                    raise self._fb_error
+                now = time.monotonic()
+                if (self._fb is not None and self._fb_time > newer_than
+                        and now - self._fb_time < STALE_FEEDBACK_S):
+                    return self._fb
+                if now >= deadline:
+                    raise ConnectionLost(f"no Dobot feedback from {self.host}:"
+                                         f"{self.feedback_port} for {timeout_s:.2f} s")
+                self._fb_cond.wait(min(0.05, deadline - now))
+
+    def _live_feedback(self) -> dp.Feedback:
+        """Latest state for a query; a dropped link is re-opened first."""
+        self._require_connected()
+        try:
+            if self._reader is None or not self._reader.is_alive() or self._fb_error:
+                self._drop_links()
+                self._open(self.connect_timeout_s)
+            return self._feedback(self.timeout_s)
+        except (ConnectionLost, ProtocolError):
+            self._drop_links()
+            raise
+
+    # ------------------------------------------------------------ dashboard
+    def _command(self, name: str, *params, check: bool = True,
+                 timeout_s: float | None = None) -> dp.Reply:
+        text = dp.format_command(name, *params)
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        with self._cmd_lock:
+            if self._dash is None:
+                self._open(self.connect_timeout_s)
+            sock = self._dash
+            try:
+                sock.sendall(text.encode())
+                raw = self._read_reply(sock, time.monotonic() + timeout_s, name)
+                reply = dp.parse_reply(raw)
+                if reply.command != name:
+                    raise ProtocolError(f"sent {name} but the reply echoes {reply.command}")
+            except OSError as exc:
+                self._close_dash()
+                raise ConnectionLost(f"Dobot dashboard {self.host}:{self.port} lost during "
+                                     f"{name}: {exc}") from exc
+            except DeviceError:
+                self._close_dash()  # the reply stream is out of step: start a fresh one
+                raise
+        if check and reply.error_id != dp.ERR_OK:
+            raise DeviceFault(f"Dobot {name} refused (ErrorID {reply.error_id})", reply.error_id)
+        return reply
+
+    def _read_reply(self, sock: socket.socket, deadline: float, name: str) -> str:
+        buf = b""
+        while not buf.endswith(b";"):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise DeviceTimeout(f"Dobot {name}: no reply within the timeout")
+            sock.settimeout(min(remaining, 1.0))
+            try:
+                chunk = sock.recv(1024)
+            except socket.timeout:
+                continue
+            if not chunk:
+                raise ConnectionLost(f"Dobot dashboard {self.host}:{self.port} closed "
+                                     f"during {name}")
+            buf += chunk
+            if len(buf) > dp.MAX_REPLY_BYTES:
+                raise ProtocolError(f"Dobot {name}: reply over {dp.MAX_REPLY_BYTES} bytes "
+                                    "without ';'")
+        try:
+            return buf.decode("ascii")
+        except UnicodeDecodeError as exc:
+            raise ProtocolError(f"Dobot {name}: reply is not ASCII: {buf[:60]!r}") from exc
+
+    def _close_dash(self) -> None:
+        if self._dash is not None:
+            self._dash.close()
+            self._dash = None
+
+    def _alarm_ids(self) -> list[int]:
+        try:
+            return dp.parse_error_ids(self._command("GetErrorID").values)
+        except DeviceError:
+            return []
+
+    # ------------------------------------------------------------ state
+    def _latch(self, state: ArmState, code: int | None, message: str) -> None:
+        with self._state_lock:
+            if self._state != ArmState.ESTOP or state == ArmState.ESTOP:
+                self._state, self._error_code, self._message = state, code, message
+
+    def _latch_controller_fault(self, what: str, mode: int | None = None) -> DeviceFault:
+        ids = self._alarm_ids()
+        if dp.ESTOP_ALARM_ID in ids or self._estop_sent:
+            code = dp.ESTOP_ALARM_ID if dp.ESTOP_ALARM_ID in ids else None
+            message = f"emergency stop ({what})"
+            self._latch(ArmState.ESTOP, code, message)
+        else:
+            code = ids[0] if ids else (mode if mode is not None else None)
+            kind = "collision detected" if mode == dp.RobotMode.COLLISION else "controller alarm"
+            message = f"{kind} ({what}; alarm ids {ids})"
+            self._latch(ArmState.FAULT, code, message)
+        return DeviceFault(f"Dobot {message}", code)
+
+    def _require_ready(self) -> None:
+        with self._state_lock:
+            state, code, message = self._state, self._error_code, self._message
+        if state in (ArmState.FAULT, ArmState.ESTOP):
+            raise DeviceFault(f"Dobot is {state.value}: {message}; call clear_fault()", code)
+
+    def get_status(self) -> ArmStatus:
+        qd = np.zeros(6)
+        if self.is_connected:
+            try:
+                fb = self._live_feedback()
+                qd = np.radians(fb.qd_deg_s)
+                with self._state_lock:
+                    healthy = self._state not in (ArmState.FAULT, ArmState.ESTOP)
+                if healthy and fb.robot_mode in (dp.RobotMode.ERROR, dp.RobotMode.COLLISION):
+                    self._latch_controller_fault(f"RobotMode {fb.robot_mode}", fb.robot_mode)
+            except DeviceError as exc:
+                self._latch(ArmState.FAULT, None, f"link lost: {exc}")
+        with self._state_lock:
+            return ArmStatus(self._state, self._error_code, self._message, qd)
+
+    def get_joint_positions(self) -> np.ndarray:
+        return np.radians(self._live_feedback().q_deg)
+
+    def get_tcp_pose(self) -> np.ndarray:
+        return dp.vendor_to_pose(self._live_feedback().tool_vector)
+
+    # ------------------------------------------------------------ motion
+    def _execute(self, trajectory: JointTrajectory, timeout_s: float) -> MoveResult:
+        self._require_ready()
+        q = np.asarray(trajectory.q_rad, dtype=float)
+        q_now = self.get_joint_positions()
+        offset = float(np.max(np.abs(q[0] - q_now)))
+        if offset > START_TOL_RAD:
+            raise SafetyViolation(
+                f"trajectory {trajectory.label!r} starts {offset:.4f} rad away from the arm's "
+                f"measured joint positions (tolerance {START_TOL_RAD} rad)")
+        planned = max(trajectory.duration_s, 1e-3)
+        if _chord_deviation(q) <= JOINT_LINE_TOL_RAD:
+            moves = [("MovJ", q[-1])]
+        elif _is_tcp_line([self.model.fk(qi) for qi in q]):
+            moves = [("MovL", self.model.fk(q[-1]))]
+        else:
+            moves = [("MovJ", q[i]) for i in _decimate(q, JOINT_LINE_TOL_RAD)]
+        v = self._speed_percent(self._full_speed_duration(q[0], moves) / planned)
+        return self._run(moves, v, timeout_s, trajectory.label)
+
+    def _full_speed_duration(self, q0: np.ndarray, moves: list) -> float:
+        total, q_prev = 0.0, q0
+        for kind, target in moves:
+            if kind == "MovJ":
+                total += plan_joint_move(q_prev, target, self.model.limits).duration_s
+                q_prev = target
+            else:
+                total += plan_linear_move(self.model, q_prev, target, self.model.limits,
+                                          self.tcp_speed_at_100_m_s).duration_s
+        return total
+
+    def _speed_percent(self, ratio: float) -> int:
+        return int(min(max(math.ceil(100.0 * ratio - 1e-9), 1), self.speed_percent))
+
+    def _move_linear(self, T_base_tcp_goal: np.ndarray, speed_m_s: float,
+                     timeout_s: float) -> MoveResult:
+        self._require_ready()
+        try:
+            traj = plan_linear_move(self.model, self.get_joint_positions(), T_base_tcp_goal,
+                                    self.safety.limits, speed_m_s, label="move_linear")
+        except MotionError as exc:
+            raise SafetyViolation(f"linear move refused: {exc}") from exc
+        problem = self.safety.check_trajectory(traj)
+        if problem is not None:
+            raise SafetyViolation(f"linear move refused: {problem}")
+        moves = [("MovL", T_base_tcp_goal)]
+        full = self._full_speed_duration(traj.q_rad[0], moves)
+        v = self._speed_percent(full / max(traj.duration_s, 1e-3))
+        return self._run(moves, v, timeout_s, "move_linear")
+
+    def _run(self, moves: list, v: int, timeout_s: float, label: str) -> MoveResult:
+        deadline = time.monotonic() + timeout_s
+        self._stop_event.clear()
+        with self._state_lock:
+            self._state = ArmState.MOVING
+        try:
+            start = self._feedback(self.timeout_s)
+            move_id = 0
+            for kind, target in moves:
+                if kind == "MovJ":
+                    param = dp.vector_param("joint", np.degrees(target))
+                else:
+                    param = dp.vector_param("pose", dp.pose_to_vendor(target))
+                reply = self._command(kind, param, f"v={v}", check=False)
+                if reply.error_id != dp.ERR_OK:
+                    raise self._latch_controller_fault(f"{kind} refused with ErrorID "
+                                                       f"{reply.error_id}")
+                move_id = reply.int_value()
+            return self._wait_done(move_id, start, deadline, label)
+        except (ConnectionLost, ProtocolError) as exc:
+            self._drop_links()
+            self._latch(ArmState.FAULT, None, f"link lost during {label!r}: {exc}")
+            raise
+        finally:
+            with self._state_lock:
+                if self._state == ArmState.MOVING:
+                    self._state = ArmState.STOPPED
+
+    def _wait_done(self, move_id: int, start: dp.Feedback, deadline: float,
+                   label: str) -> MoveResult:
+        last = time.monotonic()
+        while True:
+            if self._stop_event.is_set():
+                self._require_ready()  # an emergency_stop() ends the move with DeviceFault
+                return MoveResult(False, self._elapsed(start))
+            if time.monotonic() > deadline:
+                self._best_effort_stop()
+                raise DeviceTimeout(f"Dobot move {label!r} did not finish within the timeout")
+            fb = self._feedback(STALE_FEEDBACK_S, newer_than=last)
+            last = time.monotonic()
+            if fb.robot_mode in (dp.RobotMode.ERROR, dp.RobotMode.COLLISION):
+                raise self._latch_controller_fault(f"RobotMode {fb.robot_mode} during "
+                                                   f"{label!r}", fb.robot_mode)
+            if fb.robot_mode == dp.RobotMode.DISABLED:
+                self._latch(ArmState.FAULT, None, f"arm disabled during {label!r}")
+                raise DeviceFault(f"Dobot arm disabled during {label!r}")
+            if fb.robot_mode == dp.RobotMode.ENABLED and fb.current_command_id >= move_id:
+                if self._stop_event.is_set():  # stop() came first: the halt looks like done
+                    return MoveResult(False, self._elapsed(start, fb))
+                with self._state_lock:
+                    if self._state == ArmState.MOVING:
+                        self._state = ArmState.IDLE
+                return MoveResult(True, self._elapsed(start, fb))
+
+    def _elapsed(self, start: dp.Feedback, end: dp.Feedback | None = None) -> float:
+        end = end if end is not None else self._fb
+        return max(0.0, (end.time_stamp_ms - start.time_stamp_ms) / 1000.0) if end else 0.0
+
+    def _best_effort_stop(self) -> None:
+        try:
+            self._command("Stop")
+        except DeviceError:
+            pass  # the caller is already raising the more useful error
+
+    def stop(self) -> None:
+        """Halt the motion queue; safe from another thread while a move waits."""
+        self._stop_event.set()
+        if self.is_connected:
+            self._command("Stop")
+
+    def emergency_stop(self) -> None:
+        self._estop_sent = True
+        self._latch(ArmState.ESTOP, None, "emergency stop (EmergencyStop(1) sent)")
+        self._stop_event.set()
+        self._command("EmergencyStop", 1)
+
+    def clear_fault(self, timeout_s: float = 5.0) -> None:
+        self._require_connected()
+        with self._state_lock:
+            latched = self._state in (ArmState.FAULT, ArmState.ESTOP)
+        self._drop_links()  # a fresh link: the old one may be the fault
+        self._open(timeout_s)
+        if not latched and self._feedback(self.timeout_s).robot_mode == dp.RobotMode.ENABLED:
+            return
+        if self._estop_sent:
+            self._command("EmergencyStop", 0)
+        self._command("Stop")
+        self._command("ClearError")
+        enable = self._command("EnableRobot", check=False)
+        fb = self._settled_feedback(time.monotonic() + timeout_s)
+        if enable.error_id != dp.ERR_OK or fb.robot_mode != dp.RobotMode.ENABLED:
+            raise self._latch_controller_fault(
+                f"still unhealthy after clear: EnableRobot ErrorID {enable.error_id}, "
+                f"RobotMode {fb.robot_mode}", fb.robot_mode)
+        self._estop_sent = False
+        with self._state_lock:
+            self._state, self._error_code, self._message = ArmState.IDLE, None, ""
+
+    def _settled_feedback(self, deadline: float) -> dp.Feedback:
+        """First packet after now whose mode is not transient (a halted move may still
+        show RUNNING/PAUSE for a few cycles), or the last one at the deadline."""
+        since = time.monotonic()
+        while True:
+            fb = self._feedback(self.timeout_s, newer_than=since)
+            since = time.monotonic()
+            if fb.robot_mode not in (dp.RobotMode.RUNNING, dp.RobotMode.PAUSE) or since > deadline:
+                return fb
+
+    # ------------------------------------------------------------ tool I/O
+    def set_tool_output(self, index: int, on: bool, timeout_s: float = 1.0) -> None:
+        self._require_connected()
+        self._command("ToolDOInstant", int(index), int(bool(on)), timeout_s=timeout_s)
+
+    def get_tool_input(self, index: int, timeout_s: float = 1.0) -> bool:
+        self._require_connected()
+        value = self._command("ToolDI", int(index), timeout_s=timeout_s).int_value()
+        if value not in (0, 1):
+            raise ProtocolError(f"Dobot ToolDI({index}) returned {value}, expected 0 or 1")
+        return bool(value)
