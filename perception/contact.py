@@ -20,8 +20,8 @@ instance cues that are not distance:
   whose union is itself one flat rectangle. But offsets are a closed-set cue — trained on
   the seen blocks, they point at several block-sized "centres" on a mug, a bottle or a
   snack box — so a shape segment is cut by them only when its top view can be a row of
-  seen blocks (`is_block_row`: sides within `contact_footprint_tol_m` of the training
-  classes' dimensions). Offsets that do not gather points at all (`offset_gain`, a
+  seen blocks in a row (`is_block_row`: sides within `contact_footprint_tol_m` of lengths
+  the training classes' dimensions make). Offsets that do not gather points at all (`offset_gain`, a
   network on a camera it does not know) are ignored too.
 
 Measured with the shipped network (`cell eval table`, README): unseen everyday objects stay
@@ -441,34 +441,26 @@ def split_touching(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
     return np.unique(_fill_from_nearest(p, labels), return_inverse=True)[1]
 
 
-def trimmed_extent(r: np.ndarray, tail: float = 0.01) -> np.ndarray:
-    """Side lengths of a point set from its `tail` and 1 − `tail` quantiles per axis: the
-    extreme points are depth noise and mixed pixels."""
-    lo, hi = np.quantile(r, [tail, 1.0 - tail], axis=0)
-    return hi - lo
-
-
 def is_block_row(p: np.ndarray, seen_sizes_m: np.ndarray, tol_m: float,
                  min_fill: float) -> bool:
-    """Whether the top view of the points can be two or more seen blocks side by side:
-    within tol_m, the short side of the minimum-area rectangle matches a dimension of a
-    seen block and the long side the sum of two or more. A nearly square outline must also
-    be a rectangle (its convex hull filling `min_fill` of it; a disc fills π/4), or a
-    round object of a block's width would pass."""
+    """Whether the top view of the points can be two or more seen blocks in a row: within
+    tol_m, the short side of the minimum-area rectangle is a dimension of a seen block and
+    the long side a length that two or more of them laid end to end make. A nearly square
+    outline must also be a rectangle (its convex hull filling `min_fill` of it; a disc
+    fills π/4), or a round object of a block's width would pass."""
     dims = np.unique(np.asarray(seen_sizes_m, dtype=float))
     if len(dims) == 0 or len(p) < 3:
         return False
     xy = p[:, :2] - p[:, :2].mean(axis=0)
     r, _ = _min_area_frame(xy)
-    long, short = np.sort(trimmed_extent(r))[::-1]
+    long, short = np.sort(r.max(axis=0))[::-1]  # r starts at 0 on both axes
     if not np.any(np.abs(dims - short) <= tol_m):
         return False
-    sums, rows = set(dims.tolist()), set()  # lengths of one block, of two or more
-    while True:
-        longer = {a + d for a in sums | rows for d in dims if a + d <= long + tol_m} - rows
-        if not longer:
-            break
-        rows |= longer
+    ones, rows = {float(d) for d in dims}, set()  # lengths of one block, of two or more
+    frontier = ones
+    while frontier:
+        frontier = {a + d for a in frontier for d in dims if a + d <= long + tol_m} - rows
+        rows |= frontier
     if not any(abs(length - long) <= tol_m for length in rows):
         return False
     if long - short >= dims[0] - tol_m:
@@ -485,7 +477,7 @@ def _gated_offset_split(p: np.ndarray, geometric: np.ndarray, with_offsets: np.n
     """Offsets are a closed-set cue: the network was trained to point at the centres of
     seen blocks only, and on an unseen object (a mug, a snack box) they point at several
     block-sized "centres". So a geometric segment is cut by its offsets only where it can
-    be a row of seen blocks (`is_block_row`, tolerance `contact_footprint_tol_m`); the
+    be seen blocks in a row (`is_block_row`, tolerance `contact_footprint_tol_m`); the
     pieces' own outlines are no test, the offsets place the seam only roughly."""
     out = geometric.copy()
     next_label = int(geometric.max()) + 1
