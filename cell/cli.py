@@ -76,12 +76,81 @@ def cmd_run(args) -> int:
     try:
         devices = build_devices(cfg, sim=opts.sim, scenario=opts.scenario, seed=opts.seed,
                                 speed_factor=opts.speed_factor)
-    except UnknownDriver as exc:
-        print(f"cell: {exc}. Real drivers are not part of this build yet; add --sim to run the "
-              f"simulated twins of the same models.", file=sys.stderr)
+    except (UnknownDriver, ValueError) as exc:
+        print(f"cell: {exc}. Add --sim to run the simulated twins of the same models.",
+              file=sys.stderr)
         return EXIT_CONFIG
+    if args.record:
+        from hal.cameras.recording import RecordingCamera
+
+        devices.camera = RecordingCamera(devices.camera, args.record)
     report = run_cell(cfg, devices, opts, out, echo=print)
+    if args.record:
+        print(f"cell: recorded {devices.camera.n_frames} frame(s) to {args.record} "
+              f"(play back with `driver: replay`, options: {{path: {args.record}}})")
     return EXIT_OK if report["end_state"] in ("done", "max_cycles") else EXIT_FAILED
+
+
+def cmd_emulate(args) -> int:
+    cfg, err = _load(args.config)
+    if err is not None:
+        _print_problems(f"{args.config}: invalid, nothing started", err)
+        return EXIT_CONFIG
+    import signal
+    import threading
+
+    from cell.emulate import EmulateError, serve, start_emulators
+
+    s = cfg.system
+    try:
+        cell = start_emulators(cfg, scenario=args.scenario or s.sim.scenario,
+                               seed=args.seed if args.seed is not None else s.sim.seed,
+                               speed_factor=args.speed or s.sim.speed_factor,
+                               vendor_ports=not args.ephemeral_ports,
+                               replay=Path(args.replay) if args.replay else None)
+    except EmulateError as exc:
+        print(f"cell emulate: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except OSError as exc:  # a vendor port already taken, most often
+        print(f"cell emulate: cannot start: {exc} (another emulator running? try "
+              f"--ephemeral-ports)", file=sys.stderr)
+        return EXIT_FAILED
+    for line in cell.describe():
+        print(f"emulate: {line}")
+    if args.write_config:
+        try:
+            print(f"emulate: wrote {cell.write_config(Path(args.write_config))}; run "
+                  f"`cell run --config {args.write_config}`")
+        except EmulateError as exc:
+            cell.stop()
+            print(f"cell emulate: {exc}", file=sys.stderr)
+            return EXIT_CONFIG
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    sys.stdout.flush()
+    serve(cell, stop, echo=lambda line: print(line, flush=True))
+    return EXIT_OK
+
+
+def cmd_record(args) -> int:
+    cfg, err = _load(args.config)
+    if err is not None:
+        _print_problems(f"{args.config}: invalid, nothing started", err)
+        return EXIT_CONFIG
+    from cell.record import record_frames
+    from hal.errors import DeviceError
+
+    s = cfg.system
+    try:
+        summary = record_frames(cfg, sim=args.sim, frames=args.frames, out=Path(args.out),
+                                scenario=args.scenario or s.sim.scenario,
+                                seed=args.seed if args.seed is not None else s.sim.seed)
+    except (DeviceError, ValueError) as exc:
+        print(f"cell record: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    print(json.dumps(summary))
+    return EXIT_OK
 
 
 def cmd_bench(args) -> int:
@@ -160,7 +229,10 @@ def cmd_eval_table(args) -> int:
     for camera in args.camera:
         if _system_for(camera) is None:
             return EXIT_CONFIG
-    rows = eval_table(args.camera, [_kind(s) for s in args.scenarios.split(",")], args.method,
+    from cell.bench import parse_range
+
+    scenarios = ["boxes"] if args.scenarios == "boxes" else parse_range(args.scenarios)
+    rows = eval_table(args.camera, scenarios, args.method,
                       args.scenes, TEST_SEED if args.seed is None else args.seed, args.checkpoint)
     print(json.dumps(rows, indent=None if args.json else 1))
     return EXIT_OK
@@ -208,7 +280,31 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--max-cycles", type=int, help="stop after this many cycles")
     r.add_argument("--speed", type=float, help="simulated seconds per wall second (inf: no waiting)")
     r.add_argument("--out", help="output folder (default runs/<config>-scenario<N>-seed<S>)")
+    r.add_argument("--record", metavar="DIR", help="also record every captured frame to DIR "
+                   "(cdrgp-frames-v1; replay it with `driver: replay`)")
     r.set_defaults(func=cmd_run)
+
+    em = sub.add_parser("emulate", help="serve the system's device emulators on loopback")
+    em.add_argument("--config", required=True)
+    em.add_argument("--scenario", type=int, choices=range(1, 7), help="simulated scenario (1-6)")
+    em.add_argument("--seed", type=int, help="scenario seed")
+    em.add_argument("--speed", type=float, help="simulated seconds per wall second")
+    em.add_argument("--ephemeral-ports", action="store_true",
+                    help="free ports instead of the vendors' (8055/8056, 29999/30004)")
+    em.add_argument("--replay", metavar="RECORDING", help="camera: replay this recording "
+                    "(needed for a RealSense, which has no network protocol)")
+    em.add_argument("--write-config", metavar="OUT.yaml",
+                    help="write the system file with its drivers pointed at the emulators")
+    em.set_defaults(func=cmd_emulate)
+
+    rc = sub.add_parser("record", help="record frames from the configured camera (or its twin)")
+    rc.add_argument("--config", required=True)
+    rc.add_argument("--sim", action="store_true", help="record the camera twin")
+    rc.add_argument("--frames", type=int, default=10)
+    rc.add_argument("--out", required=True, help="a folder (cdrgp-frames-v1) or a .db3 file")
+    rc.add_argument("--scenario", type=int, choices=range(1, 7), help="simulated scenario (1-6)")
+    rc.add_argument("--seed", type=int, help="scenario seed")
+    rc.set_defaults(func=cmd_record)
 
     b = sub.add_parser("bench", help="benchmarks that print JSON")
     bsub = b.add_subparsers(dest="bench", required=True)
@@ -253,7 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
     et = esub.add_parser("table", help="methods x cameras x scenarios on shared scenes (JSON rows)")
     et.add_argument("--method", nargs="+", choices=METHODS, default=list(METHODS))
     et.add_argument("--camera", nargs="+", default=["ainstec_pro_l_200", "realsense_d455"])
-    et.add_argument("--scenarios", default="1,2,3,4,5,6")
+    et.add_argument("--scenarios", default="1-6", help="e.g. 1-6, 2,5,6 or boxes")
     et.add_argument("--scenes", type=int, default=20)
     et.add_argument("--seed", type=int, help="first world seed (default 200000)")
     et.add_argument("--checkpoint", help="network weights (default: the systems')")

@@ -215,6 +215,9 @@ class SimCfg(Strict):
 
 class SystemFile(Strict):
     name: str
+    # Folder holding robots/, cameras/, grippers/ (relative to this file; default: its
+    # own folder). Lets a generated file (`cell emulate --write-config`) live elsewhere.
+    models_dir: str | None = None
     robot: DeviceRef
     camera: CameraRef
     gripper: DeviceRef
@@ -334,9 +337,12 @@ def _validate(model: type[BaseModel], data: Any, file: str, prefix: str, problem
 _DEVICE_DIRS = {"robot": ("robots", RobotFile), "camera": ("cameras", CameraFile), "gripper": ("grippers", GripperFile)}
 
 
-def configs_root(system_path: Path) -> Path:
-    """Device model folders sit beside the system file (configs/robots/ for configs/system1.yaml)."""
-    return system_path.resolve().parent
+def configs_root(system_path: Path, data: Any = None) -> Path:
+    """Device model folders sit beside the system file (configs/robots/ for
+    configs/system1.yaml) unless its `models_dir` names another folder."""
+    base = system_path.resolve().parent
+    models_dir = data.get("models_dir") if isinstance(data, dict) else None
+    return base / models_dir if isinstance(models_dir, str) else base
 
 
 def load_system(path: str | Path) -> SystemConfig:
@@ -355,7 +361,7 @@ def load_system(path: str | Path) -> SystemConfig:
         name = ref.get("model") if isinstance(ref, dict) else None
         if not isinstance(name, str):
             continue  # already reported by the system file validation
-        dev_dir = configs_root(path) / folder
+        dev_dir = configs_root(path, data) / folder
         dev_path = dev_dir / f"{name}.yaml"
         if not dev_path.exists():
             known = sorted(p.stem for p in dev_dir.glob("*.yaml"))
