@@ -29,6 +29,7 @@ MAX_JOINT_STEP_RAD = 0.1  # per sample; more means IK switched branch (or a sing
 MAX_GRID_STEP_RAD = 0.3  # per path-grid step (≤ 5 mm / ≤ 0.02 rad of TCP motion)
 MAX_LINEAR_DURATION_S = 60.0  # slower than this means the line grazes a singularity
 CHAIN_TOL_RAD = 1e-6
+HOLD_BELOW_RAD = 1e-6  # a joint moving less than this holds still during a joint move
 _GRID_STEP_M = 0.005
 _GRID_STEP_RAD = 0.02
 _BOUND_MARGIN = 0.9  # headroom for the path-grid estimate of dq/ds
@@ -60,7 +61,10 @@ def plan_joint_move(
             )
     inp = InputParameter(N_JOINTS)
     inp.current_position = q_start.tolist()
-    inp.target_position = q_goal.tolist()
+    # A joint that barely moves (round-off from IK) defeats ruckig's phase synchronisation
+    # and bends the path in joint space; it holds still and takes its goal at the end.
+    hold = np.abs(q_goal - q_start) < HOLD_BELOW_RAD
+    inp.target_position = np.where(hold, q_start, q_goal).tolist()
     inp.max_velocity = np.asarray(limits.velocity_rad_s, dtype=float).tolist()
     inp.max_acceleration = np.asarray(limits.acceleration_rad_s2, dtype=float).tolist()
     inp.max_jerk = np.asarray(limits.jerk_rad_s3, dtype=float).tolist()

@@ -65,6 +65,19 @@ def test_joint_move_to_the_same_place_is_one_sample():
     assert traj.duration_s == 0.0 and traj.q_rad.shape == (1, 6)
 
 
+def test_joint_move_with_a_joint_barely_moving_stays_a_joint_space_line():
+    # IK round-off leaves a joint 1e-7 rad off; the move must still be the straight line
+    # a controller's joint move makes (the vendor drivers send it as one).
+    L = MODELS["elite_ec66"].limits
+    q0 = MODELS["elite_ec66"].home_rad
+    q1 = q0 + np.array([0.4, -0.3, 0.2, 0.1, 1e-7, -0.5])
+    traj = plan_joint_move(q0, q1, L)
+    s = (traj.q_rad - q0) @ (q1 - q0) / np.dot(q1 - q0, q1 - q0)
+    off_line = traj.q_rad - (q0 + s[:, None] * (q1 - q0))
+    assert np.abs(off_line).max() < 1e-4
+    np.testing.assert_array_equal(traj.q_rad[-1], q1)
+
+
 def test_joint_move_refuses_a_goal_outside_the_limits():
     m = MODELS["dobot_cr5"]
     goal = m.home_rad.copy()
