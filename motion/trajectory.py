@@ -17,7 +17,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import pinocchio as pin
-from ruckig import InputParameter, Result, Ruckig, RuckigError, Synchronization, Trajectory
+from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 
 from motion.errors import IKFailed, PlanningFailed
 from motion.ik import solve_ik
@@ -29,7 +29,6 @@ MAX_JOINT_STEP_RAD = 0.1  # per sample; more means IK switched branch (or a sing
 MAX_GRID_STEP_RAD = 0.3  # per path-grid step (≤ 5 mm / ≤ 0.02 rad of TCP motion)
 MAX_LINEAR_DURATION_S = 60.0  # slower than this means the line grazes a singularity
 CHAIN_TOL_RAD = 1e-6
-HOLD_BELOW_RAD = 1e-6  # a joint moving less than this holds still during a joint move
 _GRID_STEP_M = 0.005
 _GRID_STEP_RAD = 0.02
 _BOUND_MARGIN = 0.9  # headroom for the path-grid estimate of dq/ds
@@ -59,28 +58,28 @@ def plan_joint_move(
                 f"{_name(label)}: {name} joint {j + 1} = {q[j]:.3f} rad outside "
                 f"[{limits.lower_rad[j]:.3f}, {limits.upper_rad[j]:.3f}]"
             )
-    inp = InputParameter(N_JOINTS)
-    inp.current_position = q_start.tolist()
-    # A joint that barely moves (round-off from IK) defeats ruckig's phase synchronisation
-    # and bends the path in joint space; it holds still and takes its goal at the end.
-    hold = np.abs(q_goal - q_start) < HOLD_BELOW_RAD
-    inp.target_position = np.where(hold, q_start, q_goal).tolist()
-    inp.max_velocity = np.asarray(limits.velocity_rad_s, dtype=float).tolist()
-    inp.max_acceleration = np.asarray(limits.acceleration_rad_s2, dtype=float).tolist()
-    inp.max_jerk = np.asarray(limits.jerk_rad_s3, dtype=float).tolist()
-    inp.synchronization = Synchronization.Phase
-    traj = _calculate(inp, label)
-    t = _sample_times(traj.duration, dt_s)
-    samples = [traj.at_time(float(ti)) for ti in t]
-    q = np.array([s[0] for s in samples])
+    # The move is the joint-space line q = q_start + s·Δq, timed by a jerk-limited profile
+    # of s ∈ [0, 1] whose limits are the tightest joint's limit / |Δq_j|: the shape a
+    # controller's joint move has (the vendor drivers send it as one). Ruckig's own
+    # phase synchronisation gives up on some moves and bends the path.
+    delta = q_goal - q_start
+    moving = np.abs(delta) > 0.0
+    if not np.any(moving):
+        zero = np.zeros((1, N_JOINTS))
+        return JointTrajectory(np.zeros(1), q_goal[None, :].copy(), zero, zero.copy(), label)
+    span = np.abs(delta[moving])
+    inp = InputParameter(1)
+    inp.current_position, inp.target_position = [0.0], [1.0]
+    inp.max_velocity = [float(np.min(np.asarray(limits.velocity_rad_s)[moving] / span))]
+    inp.max_acceleration = [float(np.min(np.asarray(limits.acceleration_rad_s2)[moving] / span))]
+    inp.max_jerk = [float(np.min(np.asarray(limits.jerk_rad_s3)[moving] / span))]
+    profile = _calculate(inp, label)
+    t = _sample_times(profile.duration, dt_s)
+    s_samples = np.array([[v[0] for v in profile.at_time(float(ti))] for ti in t])  # s, ṡ, s̈
+    q = q_start + s_samples[:, :1] * delta
     q[-1] = q_goal  # exact goal despite float round-off in the profile
-    return JointTrajectory(
-        t_s=t,
-        q_rad=q,
-        qd_rad_s=np.array([s[1] for s in samples]),
-        qdd_rad_s2=np.array([s[2] for s in samples]),
-        label=label,
-    )
+    return JointTrajectory(t_s=t, q_rad=q, qd_rad_s=s_samples[:, 1:2] * delta,
+                           qdd_rad_s2=s_samples[:, 2:3] * delta, label=label)
 
 
 def plan_linear_move(

@@ -65,13 +65,13 @@ def test_joint_move_to_the_same_place_is_one_sample():
     assert traj.duration_s == 0.0 and traj.q_rad.shape == (1, 6)
 
 
-def test_joint_move_with_a_joint_barely_moving_stays_a_joint_space_line():
-    # IK round-off leaves a joint 1e-7 rad off; the move must still be the straight line
+def test_joint_move_stays_a_joint_space_line():
+    # Even with a joint barely moving (IK round-off), the move is the straight line
     # a controller's joint move makes (the vendor drivers send it as one).
     L = MODELS["elite_ec66"].limits
     q1 = MODELS["elite_ec66"].home_rad
     q0 = q1 + np.array([4.04e-01, -7.0e-03, 5.5e-01, -7.94e-01, -1e-8, 4.28e-01])
-    traj = plan_joint_move(q0, q1, L)  # without the hold: 0.027 rad off the line
+    traj = plan_joint_move(q0, q1, L)  # ruckig phase sync: 0.027 rad off the line
     s = (traj.q_rad - q0) @ (q1 - q0) / np.dot(q1 - q0, q1 - q0)
     off_line = traj.q_rad - (q0 + s[:, None] * (q1 - q0))
     assert np.abs(off_line).max() < 1e-4
