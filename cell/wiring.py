@@ -108,7 +108,9 @@ def build_devices(cfg: SystemConfig, *, sim: bool, scenario: int, seed: int,
         return cls(options={**model_file.driver_defaults, **ref.options}, sim=sim_ctx, **kwargs)
 
     arm = make("arm", s.robot, cfg.robot, model=model, safety=safety)
-    gripper = make("gripper", s.gripper, cfg.gripper, spec=gripper_spec_of(cfg))
+    # A tool-I/O gripper is driven through the arm's tool outputs.
+    extra = {"arm": arm} if not sim and s.gripper.driver == "tool_io" else {}
+    gripper = make("gripper", s.gripper, cfg.gripper, spec=gripper_spec_of(cfg), **extra)
     camera = make("camera", s.camera, cfg.camera, spec=camera_spec_of(cfg), T_base_cam=T_base_cam_of(cfg))
     return Devices(camera, arm, gripper, model, safety, sim_ctx)
 

@@ -29,6 +29,7 @@ MAX_JOINT_STEP_RAD = 0.1  # per sample; more means IK switched branch (or a sing
 MAX_GRID_STEP_RAD = 0.3  # per path-grid step (≤ 5 mm / ≤ 0.02 rad of TCP motion)
 MAX_LINEAR_DURATION_S = 60.0  # slower than this means the line grazes a singularity
 CHAIN_TOL_RAD = 1e-6
+SAME_PLACE_RAD = 1e-7  # a joint move shorter than this on every joint is no move
 _GRID_STEP_M = 0.005
 _GRID_STEP_RAD = 0.02
 _BOUND_MARGIN = 0.9  # headroom for the path-grid estimate of dq/ds
@@ -64,7 +65,7 @@ def plan_joint_move(
     # phase synchronisation gives up on some moves and bends the path.
     delta = q_goal - q_start
     moving = np.abs(delta) > 0.0
-    if not np.any(moving):
+    if np.max(np.abs(delta)) < SAME_PLACE_RAD:  # already there: nothing to time
         zero = np.zeros((1, N_JOINTS))
         return JointTrajectory(np.zeros(1), q_goal[None, :].copy(), zero, zero.copy(), label)
     span = np.abs(delta[moving])

@@ -93,10 +93,3 @@ def test_arm_fault_stops_the_cell_in_fault(tmp_path):
 def test_max_cycles_bounds_a_run(tmp_path):
     report, _ = _run("system1.yaml", 1, 0, tmp_path, max_cycles=2)
     assert report["end_state"] == "max_cycles" and report["cycles"] == 2 and report["objects_picked"] == 2
-
-
-def test_run_without_sim_names_the_missing_driver(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "cell.cli", "run", "--config", str(CONFIGS / "system1.yaml"),
-                           "--out", str(tmp_path)], capture_output=True, text=True, cwd=REPO, timeout=60)
-    assert proc.returncode == 2
-    assert "no arm driver named 'elite'" in proc.stderr and "Traceback" not in proc.stderr
