@@ -18,7 +18,7 @@ camera:
 gripper:
   model: dh_ag95
   driver: dh_modbus
-  options: {port: /dev/ttyUSB0, unit: 1}
+  options: {port: /dev/ttyUSB0, unit: 1}  # RS-485 adapter; 1 is the AG-95's factory slave id
 workspace:  # every TCP target must stay inside this box (base frame)
   min: [0.15, -0.60, -0.01]
   max: [0.75, 0.40, 0.55]

@@ -18,7 +18,7 @@ camera:
 gripper:
   model: robotiq_2f85
   driver: robotiq_modbus
-  options: {port: /dev/ttyUSB0, unit: 1}
+  options: {port: /dev/ttyUSB0, unit: 9}  # RS-485 adapter; 9 is the 2F-85's factory slave id
 workspace:  # every TCP target must stay inside this box (base frame)
   min: [0.15, -0.60, -0.01]
   max: [0.75, 0.40, 0.55]

@@ -23,6 +23,8 @@ limits:
 # Home: TCP at (0.30, -0.20, 0.40) m, tool z straight down, tool x along base x (yaw 0);
 # inside the workspace box, off the camera's view of the pick area, elbow up.
 home: [2.151803, -0.295423, 1.555758, 0.310462, -1.570796, -2.560586]
-driver_defaults:
+driver_defaults:  # hal/arms/dobot.py (TCP/IP protocol V4)
   host: 192.168.5.1
-  port: 29999
+  port: 29999  # dashboard
+  feedback_port: 30004  # 8 ms feedback packets
+  timeout_s: 2.0  # per dashboard command

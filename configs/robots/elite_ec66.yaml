@@ -21,6 +21,8 @@ limits:
 # Home: TCP at (0.30, -0.20, 0.40) m, tool z straight down, tool x along base x (yaw 0);
 # inside the workspace box, off the camera's view of the pick area, elbow up.
 home: [-0.933184, -1.875942, 1.477792, -1.172646, 1.570796, -2.503980]
-driver_defaults:
+driver_defaults:  # hal/arms/elite.py (JSON-RPC)
   host: 192.168.1.200
-  port: 8055
+  port: 8055  # JSON-RPC commands
+  monitor_port: 8056  # 8 ms binary monitor stream
+  timeout_s: 2.0  # per command
