@@ -81,9 +81,12 @@ def cmd_run(args) -> int:
               file=sys.stderr)
         return EXIT_CONFIG
     if args.record:
+        from cell.record import depth_unit_for
         from hal.cameras.recording import RecordingCamera
 
-        devices.camera = RecordingCamera(devices.camera, args.record)
+        devices.camera = RecordingCamera(devices.camera, args.record,
+                                         depth_unit_m=depth_unit_for(cfg.camera.depth_range_m[1]),
+                                         camera_model=cfg.camera.model)
     report = run_cell(cfg, devices, opts, out, echo=print)
     if args.record:
         print(f"cell: recorded {devices.camera.n_frames} frame(s) to {args.record} "

@@ -109,7 +109,7 @@ def start_emulators(cfg: SystemConfig, *, scenario: int, seed: int, speed_factor
         twin_gripper.connect()
         cell.options["gripper"] = _start_gripper(cell, s.gripper.driver, twin_gripper,
                                                  {**cfg.gripper.driver_defaults, **s.gripper.options})
-        cell.options["camera"] = _start_camera(cell, replay)
+        cell.options["camera"] = _start_camera(cell, replay, vendor_ports)
     except BaseException:
         cell.stop()
         raise
@@ -146,7 +146,7 @@ def _start_gripper(cell: EmulatedCell, driver: str, twin, options: dict) -> dict
     return {"port": emu.port_path, **({"unit": unit} if unit is not None else {})}
 
 
-def _start_camera(cell: EmulatedCell, replay: Path | None) -> dict:
+def _start_camera(cell: EmulatedCell, replay: Path | None, vendor_ports: bool) -> dict:
     """The AiNSTEC's frame server behind the fake SDK, or a replay of a recording."""
     cfg = cell.cfg
     if replay is not None:
@@ -161,11 +161,11 @@ def _start_camera(cell: EmulatedCell, replay: Path | None) -> dict:
 
         camera = SimCamera(camera_spec_of(cfg), T_base_cam_of(cfg), {}, cell.sim)
         camera.connect()
-        server = CameraServer(camera)
-        server.start()
-        cell.servers.append(server)
+        server = CameraServer(camera, **({} if vendor_ports else {"port": 0}))
+        cell.servers.append(server.start())
+        host, port = server.address
         return {"sdk_module": "simulators.emulators.ainstec_sdk",
-                "sdk_options": {"host": server.host, "port": server.port}}
+                "sdk_options": {"host": host, "port": port}}
     raise EmulateError(f"camera driver {driver!r} has no network protocol to emulate; record "
                        f"the twin (`cell run --sim --record DIR`) and pass --replay DIR")
 

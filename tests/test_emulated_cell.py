@@ -16,6 +16,7 @@ import pytest
 
 from cell.config import load_system
 from cell.emulate import EmulateError, start_emulators
+from cell.record import depth_unit_for
 from cell.runner import RunOptions, run_cell
 from cell.wiring import build_devices
 from hal.base import ArmState
@@ -38,7 +39,9 @@ def _sim_run(system: str, out: Path, record: Path | None = None) -> dict:
     cfg = load_system(CONFIGS / system)
     devices = build_devices(cfg, sim=True, scenario=1, seed=0, speed_factor=SPEED)
     if record is not None:
-        devices.camera = RecordingCamera(devices.camera, record)
+        devices.camera = RecordingCamera(devices.camera, record,
+                                         depth_unit_m=depth_unit_for(cfg.camera.depth_range_m[1]),
+                                         camera_model=cfg.camera.model)
     return run_cell(cfg, devices, _opts(True), out)
 
 
