@@ -472,13 +472,35 @@ def is_block_row(p: np.ndarray, seen_sizes_m: np.ndarray, tol_m: float,
     return bool(hull_area >= min_fill * long * short)
 
 
+def planar_share(p: np.ndarray, params: PerceptionParams) -> float:
+    """Share of the points on planar faces: region-growing patches of at least
+    `contact_min_part_points` whose RMS distance to their plane is at most
+    `contact_planar_rms_m` (a block is all faces; a cylinder lying down is one curved
+    patch, whatever its outline)."""
+    normals, curvature = estimate_normals(p, params.contact_normal_k)
+    patch = region_growing(p, normals, curvature, params.contact_adjacency_m,
+                           np.deg2rad(params.contact_angle_deg), params.contact_max_curvature)
+    planar = 0
+    for k in np.unique(patch[patch >= 0]):
+        face = p[patch == k]
+        if len(face) < params.contact_min_part_points:
+            continue
+        centred = face - face.mean(axis=0)
+        rms = np.sqrt(max(np.linalg.eigvalsh(centred.T @ centred)[0], 0.0) / len(face))
+        if rms <= params.contact_planar_rms_m:
+            planar += len(face)
+    return planar / max(len(p), 1)
+
+
 def _gated_offset_split(p: np.ndarray, geometric: np.ndarray, with_offsets: np.ndarray,
                         seen_sizes_m: np.ndarray, params: PerceptionParams) -> np.ndarray:
     """Offsets are a closed-set cue: the network was trained to point at the centres of
     seen blocks only, and on an unseen object (a mug, a snack box) they point at several
     block-sized "centres". So a geometric segment is cut by its offsets only where it can
-    be seen blocks in a row (`is_block_row`, tolerance `contact_footprint_tol_m`); the
-    pieces' own outlines are no test, the offsets place the seam only roughly."""
+    be seen blocks in a row: its outline (`is_block_row`, tolerance
+    `contact_footprint_tol_m`) and its faces (`planar_share` ≥ `contact_row_min_planar`:
+    a can lying down has a block row's outline, not its faces). The
+    pieces' own outlines are no test: the offsets place the seam only roughly."""
     out = geometric.copy()
     next_label = int(geometric.max()) + 1
     for g in np.unique(geometric):
@@ -486,9 +508,10 @@ def _gated_offset_split(p: np.ndarray, geometric: np.ndarray, with_offsets: np.n
         sub = with_offsets[members]
         pieces, counts = np.unique(sub, return_counts=True)
         big = pieces[counts >= params.contact_min_part_points]
-        if len(big) < 2 or not is_block_row(p[members], seen_sizes_m,
-                                             params.contact_footprint_tol_m,
-                                             params.contact_row_min_fill):
+        if (len(big) < 2
+                or not is_block_row(p[members], seen_sizes_m, params.contact_footprint_tol_m,
+                                    params.contact_row_min_fill)
+                or planar_share(p[members], params) < params.contact_row_min_planar):
             continue
         # Small pieces (seam strips) join their nearest big piece.
         sub = _fill_from_nearest(p[members], np.where(np.isin(sub, big), sub, -1))

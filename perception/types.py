@@ -116,6 +116,7 @@ class PerceptionParams:
     # within this of block dimensions, a square one's convex hull filling this share of it.
     contact_footprint_tol_m: float = 0.003
     contact_row_min_fill: float = 0.9
+    contact_row_min_planar: float = 0.5  # ... and this share of its points on planar faces
     contact_min_edge_points: int = 3  # parts touching along fewer points meet at a corner
     # Shape prior (perception.contact.rectangle_cut) on planar patches (RMS distance to
     # their plane below contact_planar_rms_m): a patch filling at most

@@ -144,6 +144,17 @@ def test_block_rows_are_told_from_other_outlines(long_m, short_m, row):
                         P.contact_row_min_fill) is row
 
 
+def test_offsets_do_not_cut_a_can_lying_down():
+    # 200 mm long, 50 mm across: a row of blocks seen from above, but one curved face.
+    theta = np.linspace(0.0, np.pi, 16)
+    x = np.linspace(-0.1, 0.1, 41)
+    xx, tt = np.meshgrid(x, theta)
+    can = np.stack([xx.ravel(), 0.025 * np.cos(tt).ravel(), 0.025 * (1 + np.sin(tt)).ravel()], 1)
+    assert is_block_row(can, SEEN, P.contact_footprint_tol_m, P.contact_row_min_fill)
+    halves = (can[:, 0] > 0).astype(int)
+    assert set(cdrgp_cluster(can, offsets_to_centres(can, halves, NOISE_M), P, SEEN)) == {0}
+
+
 def test_a_disc_of_block_width_is_no_block_row():
     square = rectangle_grid(0.05, 0.05)
     disc = square[np.linalg.norm(square[:, :2] - 0.025, axis=1) <= 0.025]
