@@ -57,11 +57,10 @@ class EmulatedCell:
 
     def describe(self) -> list[str]:
         """One line per emulated device: what runs where."""
-        lines = [f"arm ({self.cfg.system.robot.driver}): {self.options['robot']}",
-                 f"gripper ({self.cfg.system.gripper.driver}): {self.options['gripper']}"]
-        if self.camera_driver:
-            lines.append(f"camera ({self.camera_driver}): {self.options['camera']}")
-        return lines
+        s = self.cfg.system
+        return [f"arm ({s.robot.driver}): {self.options['robot']}",
+                f"gripper ({s.gripper.driver}): {self.options['gripper']}",
+                f"camera ({self.camera_driver or s.camera.driver}): {self.options['camera']}"]
 
     def write_config(self, out: Path) -> Path:
         """The system file with its drivers pointed at these emulators (never the input)."""
