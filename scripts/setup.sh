@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# Idempotent set-up: Debian libraries open3d needs, .venv, CPU torch, cdrgp editable.
+# Idempotent set-up: Debian libraries (open3d, headless chromium), .venv, CPU torch, cdrgp editable.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 
 need_debs=()
-for lib in libusb-1.0-0 libgl1 libegl1 libgomp1 libudev1; do
+# open3d's libraries; chromium + chromium-driver for the HMI browser test.
+for lib in libusb-1.0-0 libgl1 libegl1 libgomp1 libudev1 chromium chromium-driver; do
   dpkg -s "$lib" >/dev/null 2>&1 || need_debs+=("$lib")
 done
 if [ ${#need_debs[@]} -gt 0 ]; then
