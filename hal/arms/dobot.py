@@ -2,23 +2,13 @@
 hal.arms.dobot_protocol): dashboard commands on port 29999, state from the 8 ms
 feedback stream on port 30004, read by a background thread.
 
-Trajectories run as CONTROLLER MOVES, not streamed servo points: the cell's trajectories
-are single rest-to-rest segments (motion.trajectory: plan_joint_move is a joint-space
-straight line, plan_linear_move a TCP straight line), so one controller move reproduces
-each with the vendor's own jerk-limited interpolator, without hard-real-time 8 ms
-streaming from Python. `_execute` sends
-  - one MovJ to the last sample when every sample lies within 1e-3 rad of the joint-space
-    chord, else
-  - one MovL to fk(last) when the TCP path is a straight line (≤ 1 mm, orientation
-    within 0.01 rad of the slerp), else
-  - a chain of MovJ through samples decimated so every skipped sample lies within
-    1e-3 rad of its chord.
-Speed: v = ceil(100 · T_full / T_planned), clamped to [1, speed_percent], where T_full is
-the duration the motion planner gives the same move(s) at the model's full limits (for
-MovL at `tcp_speed_at_100_m_s`), i.e. v assumes the controller slows a move uniformly
-in time (exact for the emulator, close for velocity-bound moves). SpeedFactor is set to
-100 on connect so v alone scales the move. A move is done when the feedback shows
-RobotMode 5 and CurrentCommandId has reached the id the last move command returned.
+Trajectories run as controller moves (why, and how a trajectory is split into them:
+hal.arms.moves): a joint move is a MovJ, a linear move a MovL to fk(goal); a chain of
+joint moves is queued at once. Speed: v = hal.arms.moves.speed_percent rounded up to an
+integer, with T_full the sum over the moves (a MovL at `tcp_speed_at_100_m_s`), T_planned
+the trajectory's duration and cap speed_percent. SpeedFactor is set to 100 on connect so
+v alone scales the move. A move is done when the feedback shows RobotMode 5 and
+CurrentCommandId has reached the id the last move command returned.
 
 Faults: RobotMode 9/11 seen mid-move → DeviceFault with the first GetErrorID alarm id
 (ESTOP when it is the e-stop alarm or this driver sent EmergencyStop); a dropped or
@@ -37,68 +27,20 @@ import threading
 import time
 
 import numpy as np
-import pinocchio as pin
 
 from hal.arms import dobot_protocol as dp
+from hal.arms.moves import (ControllerMove, check_start, checked_line, controller_moves,
+                            speed_percent)
 from hal.base import Arm, ArmState, ArmStatus, MoveResult, ToolIO
-from hal.errors import (ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, ProtocolError,
-                        SafetyViolation)
+from hal.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, ProtocolError
+from hal.net import close_socket, connect_with_backoff, recv_before
 from hal.registry import register
-from motion.errors import MotionError
 from motion.robot import RobotModel
 from motion.safety import SafetyLimits
 from motion.trajectory import plan_joint_move, plan_linear_move
 from motion.types import JointTrajectory
 
-START_TOL_RAD = 1e-3  # a trajectory must start at the measured joints (like SimArm)
-JOINT_LINE_TOL_RAD = 1e-3
-TCP_LINE_TOL_M = 1e-3
-TCP_LINE_TOL_RAD = 1e-2
 STALE_FEEDBACK_S = 0.5  # no packet for this long = the stream is lost
-_BACKOFF_START_S, _BACKOFF_MAX_S = 0.1, 1.0
-
-
-def _chord_deviation(q: np.ndarray) -> float:
-    """Largest distance (rad, per joint) of the rows of q from the chord q[0] → q[-1]."""
-    d = q[-1] - q[0]
-    rel = q - q[0]
-    nn = float(d @ d)
-    s = np.zeros(len(q)) if nn < 1e-18 else np.clip(rel @ d / nn, 0.0, 1.0)
-    return float(np.max(np.abs(rel - s[:, None] * d)))
-
-
-def _decimate(q: np.ndarray, tol: float) -> list[int]:
-    """Indices of waypoints (last included, first excluded) such that every sample lies
-    within `tol` of the chord between consecutive waypoints."""
-    out, anchor, j = [], 0, 1
-    while j < len(q):
-        if j + 1 < len(q) and _chord_deviation(q[anchor:j + 2]) <= tol:
-            j += 1
-            continue
-        out.append(j)
-        anchor, j = j, j + 1
-    return out
-
-
-def _is_tcp_line(T: list[np.ndarray]) -> bool:
-    p = np.array([t[:3, 3] for t in T])
-    dp_ = p[-1] - p[0]
-    length2 = float(dp_ @ dp_)
-    w = pin.log3(T[0][:3, :3].T @ T[-1][:3, :3])
-    if length2 > 1e-12:
-        s = np.clip((p - p[0]) @ dp_ / length2, 0.0, 1.0)
-    else:
-        ww = float(w @ w)
-        if ww < 1e-12:
-            return False  # no TCP motion: let a joint move handle it
-        s = np.clip([pin.log3(T[0][:3, :3].T @ t[:3, :3]) @ w / ww for t in T], 0.0, 1.0)
-    if np.max(np.linalg.norm(p - (p[0] + s[:, None] * dp_), axis=1)) > TCP_LINE_TOL_M:
-        return False
-    for si, t in zip(s, T):
-        R_line = T[0][:3, :3] @ pin.exp3(si * w)
-        if np.linalg.norm(pin.log3(R_line.T @ t[:3, :3])) > TCP_LINE_TOL_RAD:
-            return False
-    return True
 
 
 @register("arm", "dobot")
@@ -161,28 +103,12 @@ class DobotArm(Arm, ToolIO):
             self._feedback(max(0.05, deadline - time.monotonic()))
 
     def _open_socket(self, port: int, deadline: float) -> socket.socket:
-        delay, last = _BACKOFF_START_S, None
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise DeviceTimeout(f"could not connect to Dobot at {self.host}:{port}: {last}")
-            try:
-                s = socket.create_connection((self.host, port), timeout=min(remaining, 1.0))
-                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                return s
-            except OSError as exc:
-                last = exc
-            time.sleep(min(delay, max(0.0, deadline - time.monotonic())))
-            delay = min(2 * delay, _BACKOFF_MAX_S)
+        return connect_with_backoff(self.host, port, deadline, "Dobot controller")
 
     def _drop_links(self) -> None:
         for s in (self._dash, self._fb_sock):
             if s is not None:
-                try:
-                    s.shutdown(socket.SHUT_RDWR)
-                except OSError:
-                    pass
-                s.close()
+                close_socket(s)
         self._dash = self._fb_sock = None
         if self._reader is not None and self._reader is not threading.current_thread():
             self._reader.join(timeout=2.0)
@@ -279,18 +205,8 @@ class DobotArm(Arm, ToolIO):
     def _read_reply(self, sock: socket.socket, deadline: float, name: str) -> str:
         buf = b""
         while not buf.endswith(b";"):
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise DeviceTimeout(f"Dobot {name}: no reply within the timeout")
-            sock.settimeout(min(remaining, 1.0))
-            try:
-                chunk = sock.recv(1024)
-            except socket.timeout:
-                continue
-            if not chunk:
-                raise ConnectionLost(f"Dobot dashboard {self.host}:{self.port} closed "
-                                     f"during {name}")
-            buf += chunk
+            buf += recv_before(sock, deadline, f"Dobot dashboard {self.host}:{self.port}", name,
+                               1024)
             if len(buf) > dp.MAX_REPLY_BYTES:
                 raise ProtocolError(f"Dobot {name}: reply over {dp.MAX_REPLY_BYTES} bytes "
                                     "without ';'")
@@ -301,7 +217,7 @@ class DobotArm(Arm, ToolIO):
 
     def _close_dash(self) -> None:
         if self._dash is not None:
-            self._dash.close()
+            close_socket(self._dash)
             self._dash = None
 
     def _alarm_ids(self) -> list[int]:
@@ -359,54 +275,43 @@ class DobotArm(Arm, ToolIO):
     # ------------------------------------------------------------ motion
     def _execute(self, trajectory: JointTrajectory, timeout_s: float) -> MoveResult:
         self._require_ready()
-        q = np.asarray(trajectory.q_rad, dtype=float)
-        q_now = self.get_joint_positions()
-        offset = float(np.max(np.abs(q[0] - q_now)))
-        if offset > START_TOL_RAD:
-            raise SafetyViolation(
-                f"trajectory {trajectory.label!r} starts {offset:.4f} rad away from the arm's "
-                f"measured joint positions (tolerance {START_TOL_RAD} rad)")
-        planned = max(trajectory.duration_s, 1e-3)
-        if _chord_deviation(q) <= JOINT_LINE_TOL_RAD:
-            moves = [("MovJ", q[-1])]
-        elif _is_tcp_line([self.model.fk(qi) for qi in q]):
-            moves = [("MovL", self.model.fk(q[-1]))]
-        else:
-            moves = [("MovJ", q[i]) for i in _decimate(q, JOINT_LINE_TOL_RAD)]
-        v = self._speed_percent(self._full_speed_duration(q[0], moves) / planned)
-        return self._run(moves, v, timeout_s, trajectory.label)
+        check_start(trajectory, self.get_joint_positions())
+        moves = controller_moves(trajectory, self.model)
+        full, q_prev = 0.0, np.asarray(trajectory.q_rad[0], dtype=float)
+        for m in moves:
+            full += self._full_speed_duration(q_prev, m)
+            q_prev = m.q_goal_rad
+        return self._run([self._command_of(m) for m in moves],
+                         self._v(full, trajectory.duration_s), timeout_s, trajectory.label)
 
-    def _full_speed_duration(self, q0: np.ndarray, moves: list) -> float:
-        total, q_prev = 0.0, q0
-        for kind, target in moves:
-            if kind == "MovJ":
-                total += plan_joint_move(q_prev, target, self.model.limits).duration_s
-                q_prev = target
-            else:
-                total += plan_linear_move(self.model, q_prev, target, self.model.limits,
-                                          self.tcp_speed_at_100_m_s).duration_s
-        return total
+    def _command_of(self, move: ControllerMove) -> tuple[str, str]:
+        if move.kind == "joint":
+            return "MovJ", dp.vector_param("joint", np.degrees(move.q_goal_rad))
+        return "MovL", dp.vector_param("pose", dp.pose_to_vendor(self.model.fk(move.q_goal_rad)))
 
-    def _speed_percent(self, ratio: float) -> int:
-        return int(min(max(math.ceil(100.0 * ratio - 1e-9), 1), self.speed_percent))
+    def _full_speed_duration(self, q_from: np.ndarray, move: ControllerMove) -> float:
+        if move.kind == "joint":
+            return plan_joint_move(q_from, move.q_goal_rad, self.model.limits).duration_s
+        return plan_linear_move(self.model, q_from, self.model.fk(move.q_goal_rad),
+                                self.model.limits, self.tcp_speed_at_100_m_s).duration_s
+
+    def _v(self, full_speed_s: float, planned_s: float) -> int:
+        # v is an integer: rounded up (past float noise), a move runs a little fast, never slow.
+        return math.ceil(speed_percent(full_speed_s, planned_s, self.speed_percent) - 1e-9)
 
     def _move_linear(self, T_base_tcp_goal: np.ndarray, speed_m_s: float,
                      timeout_s: float) -> MoveResult:
         self._require_ready()
-        try:
-            traj = plan_linear_move(self.model, self.get_joint_positions(), T_base_tcp_goal,
-                                    self.safety.limits, speed_m_s, label="move_linear")
-        except MotionError as exc:
-            raise SafetyViolation(f"linear move refused: {exc}") from exc
-        problem = self.safety.check_trajectory(traj)
-        if problem is not None:
-            raise SafetyViolation(f"linear move refused: {problem}")
-        moves = [("MovL", T_base_tcp_goal)]
-        full = self._full_speed_duration(traj.q_rad[0], moves)
-        v = self._speed_percent(full / max(traj.duration_s, 1e-3))
-        return self._run(moves, v, timeout_s, "move_linear")
+        traj = checked_line(self.model, self.safety, self.get_joint_positions(), T_base_tcp_goal,
+                            speed_m_s)
+        full = plan_linear_move(self.model, traj.q_rad[0], T_base_tcp_goal, self.model.limits,
+                                self.tcp_speed_at_100_m_s).duration_s
+        commands = [("MovL", dp.vector_param("pose", dp.pose_to_vendor(T_base_tcp_goal)))]
+        return self._run(commands, self._v(full, traj.duration_s), timeout_s, "move_linear")
 
-    def _run(self, moves: list, v: int, timeout_s: float, label: str) -> MoveResult:
+    def _run(self, commands: list[tuple[str, str]], v: int, timeout_s: float,
+             label: str) -> MoveResult:
+        """Queue the move commands (name, target parameter) at speed v; wait for the last."""
         deadline = time.monotonic() + timeout_s
         self._stop_event.clear()
         with self._state_lock:
@@ -414,11 +319,7 @@ class DobotArm(Arm, ToolIO):
         try:
             start = self._feedback(self.timeout_s)
             move_id = 0
-            for kind, target in moves:
-                if kind == "MovJ":
-                    param = dp.vector_param("joint", np.degrees(target))
-                else:
-                    param = dp.vector_param("pose", dp.pose_to_vendor(target))
+            for kind, param in commands:
                 reply = self._command(kind, param, f"v={v}", check=False)
                 if reply.error_id != dp.ERR_OK:
                     raise self._latch_controller_fault(f"{kind} refused with ErrorID "

@@ -19,21 +19,14 @@ Protocol facts used (wire format in hal.arms.elite_protocol):
   `tool_output_addr` / `tool_input_addr` (+ index) of options (check the controller's I/O
   configuration; the SDK has no separate tool-I/O call).
 
-Trajectories run as CONTROLLER MOVES, not streamed servo points: the cell's trajectories
-are single rest-to-rest segments (motion.trajectory: plan_joint_move is a straight line in
-joint space, plan_linear_move a straight TCP line), so a controller move reproduces them
-with the vendor's own jerk-limited interpolator, without hard-real-time 8 ms streaming
-from Python. `_execute` sends
-- one `moveByJoint` when every sample lies within 1e-3 rad of the joint-space chord;
-  speed% = 100 · T_full / T_planned, T_full being the duration of the same move at the
-  model's full limits (speed s scales velocity by s, acceleration s², jerk s³, so the
-  move takes T_full / s), clamped to [1, speed_percent];
-- else one `moveByLine` when the TCP path is a straight line (every sample within 1 mm of
-  the chord and 0.01 rad of the slerped orientation); speed = the trajectory's peak TCP
-  speed (mm/s, the speed the controller's line profile cruises at), clamped to
-  [1, 3000 · speed_percent / 100];
-- else a chain of `moveByJoint` through samples decimated so that every skipped sample lies
-  within 1e-3 rad of its chord.
+Trajectories run as controller moves (why, and how a trajectory is split into them:
+hal.arms.moves), one after the other:
+- a joint move is a `moveByJoint` at hal.arms.moves.speed_percent of its own planned
+  duration, capped at speed_percent;
+- a linear move is a `moveByLine` to the goal joints at the trajectory's peak TCP speed
+  (mm/s, the speed the controller's line profile cruises at), clamped to
+  [1, 3000 · speed_percent / 100]; as that speed times only translation, a linear move
+  needs at least 1 mm of TCP travel (shorter lines run as joint moves).
 A move is done when the monitor shows STOP with the joints within 1e-3 rad of the target.
 
 Options (with defaults): host "127.0.0.1", port 8055, monitor_port 8056, timeout_s 2.0 (per
@@ -49,32 +42,30 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
 
 from hal.arms.elite_protocol import (
     COMMAND_PORT, LINEAR_SPEED_RANGE_MM_S, MONITOR_PORT, LineBuffer, MonitorPacket, RobotMode,
-    RobotState, as_bool, as_int, build_request, close_socket, joints_from_wire, joints_to_wire,
-    monitor_size, parse_reply, pose_to_wire, unpack_monitor,
+    RobotState, as_bool, as_int, build_request, joints_from_wire, joints_to_wire, monitor_size,
+    parse_reply, pose_to_wire, unpack_monitor,
+)
+from hal.arms.moves import (
+    ControllerMove, check_start, checked_line, controller_moves, speed_percent,
 )
 from hal.base import Arm, ArmState, ArmStatus, MoveResult, ToolIO
 from hal.errors import (
     ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, ProtocolError, SafetyViolation,
 )
+from hal.net import close_socket, connect_with_backoff, recv_before
 from hal.registry import register
-from motion.errors import MotionError
 from motion.robot import RobotModel
 from motion.safety import SafetyLimits
-from motion.trajectory import plan_joint_move, plan_linear_move
+from motion.trajectory import plan_joint_move
 from motion.types import JointTrajectory
 
-START_TOL_RAD = 1e-3  # a trajectory must start where the arm is (as SimArm)
 AT_TARGET_RAD = 1e-3  # a move is done when the joints are this close to the target
-JOINT_CHORD_TOL_RAD = 1e-3
-LINE_TOL_M = 1e-3
-LINE_ROT_TOL_RAD = 1e-2
+MIN_LINE_M = 1e-3  # moveByLine speed (mm/s) cannot time a shorter line
 TOOL_FRAME_TOL_M = 5e-3  # controller TCP vs the model's fk at connect
 STALE_S = 0.5  # no monitor packet for this long = the stream is lost
-BACKOFF_START_S, BACKOFF_MAX_S = 0.1, 1.0
 CLEAR_TRIES, CLEAR_SETTLE_S = 3, 0.3
 
 
@@ -154,13 +145,9 @@ class EliteArm(Arm, ToolIO):
         deadline = time.monotonic() + timeout_s
         self._stop_requested.clear()
         start = self._ready_for_motion(deadline)
-        offset = float(np.max(np.abs(trajectory.q_rad[0] - start.q_rad)))
-        if offset > START_TOL_RAD:
-            raise SafetyViolation(
-                f"trajectory {trajectory.label!r} starts {offset:.4f} rad away from the arm's "
-                f"measured joint positions (tolerance {START_TOL_RAD} rad); nothing was sent")
+        check_start(trajectory, start.q_rad)
         end = start
-        for move in self._controller_moves(trajectory):
+        for move in self._vendor_moves(trajectory):
             if self._stop_requested.is_set():
                 return self._result(False, start, end)
             completed, end = self._run_move(move, deadline, trajectory.label)
@@ -175,14 +162,7 @@ class EliteArm(Arm, ToolIO):
         deadline = time.monotonic() + timeout_s
         self._stop_requested.clear()
         start = self._ready_for_motion(deadline)
-        try:
-            plan = plan_linear_move(self.model, start.q_rad, T_base_tcp_goal, self.model.limits,
-                                    speed_m_s, label="move_linear")
-        except MotionError as exc:
-            raise SafetyViolation(f"linear move refused: {exc}") from exc
-        problem = self.safety.check_trajectory(plan)
-        if problem is not None:
-            raise SafetyViolation(f"linear move refused: {problem}")
+        plan = checked_line(self.model, self.safety, start.q_rad, T_base_tcp_goal, speed_m_s)
         q_goal = joints_from_wire(self._call(
             "inverseKinematic", {"targetPose": pose_to_wire(T_base_tcp_goal),
                                  "referencePos": joints_to_wire(start.q_rad)},
@@ -191,55 +171,31 @@ class EliteArm(Arm, ToolIO):
         if branch > 10 * AT_TARGET_RAD:
             raise SafetyViolation(f"linear move refused: the controller's IK goal is {branch:.3f} "
                                   "rad from the checked line's end (another IK branch)")
-        lo, hi = LINEAR_SPEED_RANGE_MM_S
-        speed = float(np.clip(speed_m_s * 1000.0, lo, hi * self.speed_percent / 100.0))
-        completed, end = self._run_move(_Move("moveByLine", q_goal, speed), deadline,
-                                        "move_linear")
+        completed, end = self._run_move(
+            _Move("moveByLine", q_goal, self._line_speed(speed_m_s * 1000.0)), deadline,
+            "move_linear")
         return self._result(completed, start, end)
 
-    def _controller_moves(self, traj: JointTrajectory) -> list[_Move]:
-        q, t = np.asarray(traj.q_rad, dtype=float), np.asarray(traj.t_s, dtype=float)
-        last = len(q) - 1
-        if last == 0 or np.max(np.abs(q[-1] - q[0])) < 1e-9:
-            return []  # nothing to move
-        if _chord_deviation(q, 0, last) <= JOINT_CHORD_TOL_RAD:
-            return [self._joint_move(q[0], q[-1], t[-1])]
-        line_speed = self._line_speed(traj)
-        if line_speed is not None:
-            return [_Move("moveByLine", q[-1], line_speed)]
-        moves, a = [], 0
-        while a < last:
-            b = a + 1
-            while b < last and _chord_deviation(q, a, b + 1) <= JOINT_CHORD_TOL_RAD:
-                b += 1
-            moves.append(self._joint_move(q[a], q[b], t[b] - t[a]))
-            a = b
+    def _vendor_moves(self, traj: JointTrajectory) -> list[_Move]:
+        moves: list[_Move] = []
+        q_from = np.asarray(traj.q_rad[0], dtype=float)
+        for m in controller_moves(traj, self.model, min_line_m=MIN_LINE_M):
+            if m.kind == "joint":
+                moves.append(self._joint_move(q_from, m))
+            else:  # a linear move is the whole trajectory
+                peak_mm_s = 1000.0 * _peak_tcp_speed_m_s(self.model, traj)
+                moves.append(_Move("moveByLine", m.q_goal_rad, self._line_speed(peak_mm_s)))
+            q_from = m.q_goal_rad
         return moves
 
-    def _joint_move(self, q_from: np.ndarray, q_to: np.ndarray, planned_s: float) -> _Move:
-        full_speed_s = plan_joint_move(q_from, q_to, self.model.limits).duration_s
-        pct = 100.0 * full_speed_s / max(planned_s, 1e-9)
-        return _Move("moveByJoint", q_to, float(np.clip(pct, 1.0, self.speed_percent)))
+    def _joint_move(self, q_from: np.ndarray, move: ControllerMove) -> _Move:
+        full_speed_s = plan_joint_move(q_from, move.q_goal_rad, self.model.limits).duration_s
+        return _Move("moveByJoint", move.q_goal_rad,
+                     speed_percent(full_speed_s, move.duration_s, self.speed_percent))
 
-    def _line_speed(self, traj: JointTrajectory) -> float | None:
-        """Peak TCP speed in mm/s when the TCP path is a straight line, else None."""
-        T = [self.model.fk(q) for q in traj.q_rad]
-        p = np.array([Ti[:3, 3] for Ti in T])
-        chord = p[-1] - p[0]
-        length = float(np.linalg.norm(chord))
-        if length < LINE_TOL_M:
-            return None
-        s = np.clip((p - p[0]) @ chord / length**2, 0.0, 1.0)
-        if np.max(np.linalg.norm(p - (p[0] + s[:, None] * chord), axis=1)) > LINE_TOL_M:
-            return None
-        R0 = T[0][:3, :3]
-        w = pin.log3(R0.T @ T[-1][:3, :3])
-        for si, Ti in zip(s, T):
-            if np.linalg.norm(pin.log3((R0 @ pin.exp3(si * w)).T @ Ti[:3, :3])) > LINE_ROT_TOL_RAD:
-                return None
-        peak = float(np.max(np.linalg.norm(np.diff(p, axis=0), axis=1) / np.diff(traj.t_s)))
+    def _line_speed(self, mm_s: float) -> float:
         lo, hi = LINEAR_SPEED_RANGE_MM_S
-        return float(np.clip(peak * 1000.0, lo, hi * self.speed_percent / 100.0))
+        return float(np.clip(mm_s, lo, hi * self.speed_percent / 100.0))
 
     def _run_move(self, move: _Move, deadline: float, label: str) -> tuple[bool, MonitorPacket]:
         """Send one controller move and follow it on the monitor until it ends."""
@@ -450,10 +406,10 @@ class EliteArm(Arm, ToolIO):
             try:
                 sock.sendall(build_request(method, params, self._next_id))
                 reply = parse_reply(self._read_line(sock, deadline, method))
-            except (ProtocolError, DeviceTimeout) as exc:
+            except ProtocolError as exc:
                 self._drop_command()  # the next reply could be this one's: resync by reconnecting
-                raise type(exc)(f"{method}: {exc}") from exc
-            except ConnectionLost:
+                raise ProtocolError(f"{method}: {exc}") from exc
+            except (DeviceTimeout, ConnectionLost):  # messages already name the method
                 self._drop_command()
                 raise
             except OSError as exc:
@@ -471,17 +427,8 @@ class EliteArm(Arm, ToolIO):
 
     def _read_line(self, sock: socket.socket, deadline: float, method: str) -> bytes:
         while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise DeviceTimeout(f"no reply from {self.host}:{self.port} within the timeout")
-            sock.settimeout(min(left, 1.0))
-            try:
-                data = sock.recv(4096)
-            except TimeoutError:
-                continue
-            if not data:
-                raise ConnectionLost(f"{method}: {self.host}:{self.port} closed the connection")
-            lines = self._lines.feed(data)
+            lines = self._lines.feed(recv_before(sock, deadline, f"{self.host}:{self.port}",
+                                                 method))
             if lines:
                 return lines[0]  # one request in flight: one reply line
 
@@ -491,21 +438,7 @@ class EliteArm(Arm, ToolIO):
             close_socket(sock)
 
     def _open(self, port: int, deadline: float) -> socket.socket:
-        """Connect with exponential back-off (0.1 s doubling to 1 s) until `deadline`."""
-        delay, last = BACKOFF_START_S, None
-        while True:
-            try:
-                sock = socket.create_connection((self.host, port),
-                                                timeout=max(0.05, min(1.0, _left(deadline))))
-                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                return sock
-            except OSError as exc:
-                last = exc
-            if time.monotonic() + delay > deadline:
-                raise DeviceTimeout(f"Elite controller at {self.host}:{port} did not accept a "
-                                    f"connection in time: {last}")
-            time.sleep(delay)
-            delay = min(2 * delay, BACKOFF_MAX_S)
+        return connect_with_backoff(self.host, port, deadline, "Elite controller")
 
     # ------------------------------------------------------------ monitor port
     def _ensure_monitor(self, deadline: float) -> None:
@@ -593,14 +526,9 @@ def _fault_of(pkt: MonitorPacket) -> _Fault:
     return _Fault(ArmState.FAULT, int(RobotState.ERROR), "controller alarm", ask_alarm=True)
 
 
-def _chord_deviation(q: np.ndarray, a: int, b: int) -> float:
-    """Largest distance (max-norm, rad) of samples a..b from the joint-space chord a→b."""
-    seg, d = q[a:b + 1] - q[a], q[b] - q[a]
-    dd = float(d @ d)
-    if dd < 1e-18:
-        return float(np.max(np.abs(seg)))
-    s = np.clip(seg @ d / dd, 0.0, 1.0)
-    return float(np.max(np.abs(seg - s[:, None] * d)))
+def _peak_tcp_speed_m_s(model: RobotModel, traj: JointTrajectory) -> float:
+    p = np.array([model.fk(q)[:3, 3] for q in traj.q_rad])
+    return float(np.max(np.linalg.norm(np.diff(p, axis=0), axis=1) / np.diff(traj.t_s)))
 
 
 def _recv_exact(sock: socket.socket, n: int) -> bytes:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import enum
 import json
-import socket
 import struct
 from dataclasses import dataclass
 from typing import Any
@@ -363,16 +362,6 @@ def unpack_monitor(data: bytes) -> MonitorPacket:
         digital_inputs=int(field("digital_ioInput")[0]),
         digital_outputs=int(field("digital_ioOutput")[0]),
     )
-
-
-def close_socket(sock: socket.socket) -> None:
-    """Close a link from either end; shutdown() first wakes a thread blocked in recv on it,
-    which close() alone does not."""
-    try:
-        sock.shutdown(socket.SHUT_RDWR)
-    except OSError:
-        pass  # already disconnected
-    sock.close()
 
 
 def _is_int(v: Any) -> bool:

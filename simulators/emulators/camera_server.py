@@ -30,6 +30,7 @@ import threading
 import numpy as np
 
 from hal.base import Frame
+from hal.net import close_socket
 from simulators.camera_twin import SimCamera
 
 MAGIC = b"ACAM"
@@ -150,11 +151,7 @@ class CameraServer:
         """Stop serving (the emulators' common start/stop interface)."""
         self._stop.set()
         for sock in [self._listener, *self._clients]:
-            try:  # shutdown, not just close, wakes a thread blocked in accept() / recv()
-                sock.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-        self._listener.close()
+            close_socket(sock)  # shutdown first: wakes a thread blocked in accept() / recv()
         for t in self._threads:
             t.join(timeout=2.0)
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from hal.arms import dobot_protocol as dp
 from hal.errors import DeviceError, ProtocolError, SafetyViolation
+from hal.net import close_socket
 from motion.errors import MotionError
 from motion.trajectory import plan_joint_move, plan_linear_move
 from motion.types import JointLimits
@@ -202,11 +203,7 @@ class DobotEmulator:
             self._clients, self._feedback_clients = [], []
             self._halt_locked()
         for s in socks:
-            try:
-                s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-            s.close()
+            close_socket(s)
 
     # ------------------------------------------------------------ dashboard
     def _serve(self, conn: socket.socket) -> None:

@@ -33,10 +33,11 @@ import numpy as np
 from hal.arms.elite_protocol import (
     COMMAND_PORT, INVALID_PARAMS, LINEAR_SPEED_RANGE_MM_S, METHOD_NOT_FOUND, MONITOR_PERIOD_S,
     MONITOR_PORT, PARSE_ERROR, SERVER_ERROR, LineBuffer, MonitorPacket, Request, RobotMode,
-    RobotState, as_floats, build_error, build_result, close_socket, joints_from_wire,
+    RobotState, as_floats, build_error, build_result, joints_from_wire,
     joints_to_wire, pack_monitor, parse_request, pose_from_wire, pose_to_wire,
 )
 from hal.errors import DeviceFault, ProtocolError
+from hal.net import close_socket
 from motion.errors import MotionError
 from motion.ik import solve_ik
 from motion.trajectory import plan_joint_move, plan_linear_move
