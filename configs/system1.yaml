@@ -31,7 +31,7 @@ place:  # TCP position where a grasped object is released, and the bin it drops 
   bin_min: [0.12, -0.55, -0.05]
   bin_max: [0.38, -0.29, 0.30]
 perception:
-  method: pointgroup  # SSGC-Seg + PointGroup geo-clustering + ScoreNet‡ (README: why not cdrgp yet)
+  method: cdrgp  # SSGC-Seg + PointGroup geo-clustering split at contacts + ScoreNet‡ (README: Perception)
   checkpoint: ../models/boxes/policy.pt  # trained on AiNSTEC boxes only (models/boxes/MODEL_CARD.md)
   voxel_size_m: 0.005
   n_theta: 60
