@@ -333,7 +333,7 @@ def cut_non_rectangular(p: np.ndarray, patch: np.ndarray, smooth: np.ndarray,
         if len(flat) < 2 * params.contact_min_part_points:
             continue
         pts = p[flat] - p[flat].mean(axis=0)
-        if np.sqrt(np.linalg.eigvalsh(pts.T @ pts)[0] / len(pts)) > params.contact_planar_rms_m:
+        if np.sqrt(max(np.linalg.eigvalsh(pts.T @ pts)[0], 0.0) / len(pts)) > params.contact_planar_rms_m:
             continue
         side = rectangle_cut(p[members], params)
         if side is None:
