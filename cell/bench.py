@@ -1,4 +1,5 @@
-"""`cell bench sim`: run simulated cells over systems × scenarios × seeds, print JSON."""
+"""`cell bench sim`: run simulated cells over systems × scenarios × seeds, print JSON.
+`cell bench control`: e-stop latency through the control API, print JSON."""
 
 from __future__ import annotations
 
@@ -6,11 +7,20 @@ import json
 import logging
 import math
 import tempfile
+import threading
+import time
 from pathlib import Path
+from typing import Callable
+
+import numpy as np
 
 from cell.config import load_system
+from cell.control import ControlClient, Endpoint
 from cell.runner import RunOptions, run_cell
 from cell.wiring import build_devices
+from hal.base import ArmState
+
+ESTOP_TARGET_P50_MS = 50.0
 
 
 def parse_range(text: str) -> list[int]:
@@ -61,3 +71,87 @@ def main_bench(args) -> int:
     text = json.dumps(result, indent=None if args.compact else 2)
     print(text)
     return 0
+
+
+def wait_until(cond: Callable[[], bool], timeout_s: float, poll_s: float = 0.005) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll_s)
+    return True
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return round(float(np.percentile(values, q)), 2) if values else None
+
+
+def bench_control(config: str, trials: int, speed_factor: float) -> dict:
+    """A simulated cell (scenario 1) serving its control API on a free loopback port; each
+    trial: `start`, wait until the arm twin moves, POST /api/estop, then time until the twin
+    reports ESTOP with every joint velocity zero; `reset` (homes) before the next."""
+    logging.getLogger("cell").setLevel(logging.ERROR)
+    cfg = load_system(config)
+    devices = build_devices(cfg, sim=True, scenario=1, seed=0, speed_factor=speed_factor)
+    arm = devices.arm
+    up: dict = {}
+    started = threading.Event()
+
+    def on_started(ctl, server) -> None:
+        up["ctl"], up["address"] = ctl, f"127.0.0.1:{server.port}"
+        started.set()
+
+    def moving() -> bool:
+        st = arm.get_status()
+        return st.state is ArmState.MOVING and bool(np.any(st.joint_velocity_rad_s != 0))
+
+    def at_rest() -> bool:
+        st = arm.get_status()
+        return st.state is ArmState.ESTOP and not np.any(st.joint_velocity_rad_s)
+
+    latencies, requests, problems = [], [], []
+    opts = RunOptions(True, 1, 0, cfg.system.cell.max_cycles, speed_factor)
+    with tempfile.TemporaryDirectory() as out:
+        def cell() -> None:
+            try:
+                run_cell(cfg, devices, opts, Path(out), control=Endpoint("127.0.0.1", 0),
+                         wait=True, on_started=on_started)
+            except Exception as exc:  # reported by the waiting thread
+                up["error"] = exc
+
+        runner = threading.Thread(target=cell, name="bench-cell", daemon=True)
+        runner.start()
+        if not wait_until(lambda: started.is_set() or not runner.is_alive(), 120):
+            raise RuntimeError("the simulated cell did not start within 120 s")
+        if "error" in up:
+            raise up["error"]
+        try:
+            with ControlClient(up["address"]) as client:
+                for trial in range(trials):
+                    if not wait_until(lambda: client.status()["state"] == "idle", 120, 0.02):
+                        problems.append(f"trial {trial}: the cell did not return to idle")
+                        break
+                    client.command("start")
+                    if not wait_until(moving, 120, 0.0005):
+                        problems.append(f"trial {trial}: the arm never moved ({client.status()['state']})")
+                        break
+                    t0 = time.perf_counter()
+                    client.command("estop")
+                    t_reply = time.perf_counter()
+                    if not wait_until(at_rest, 5.0, 0.0002):
+                        problems.append(f"trial {trial}: the arm twin did not come to rest")
+                        break
+                    latencies.append((time.perf_counter() - t0) * 1e3)
+                    requests.append((t_reply - t0) * 1e3)
+                    client.command("reset")
+        finally:
+            up["ctl"].request_exit()
+            runner.join(60)
+    p50 = _percentile(latencies, 50)
+    return {"config": config, "speed_factor": speed_factor, "trials": len(latencies),
+            "estop_to_rest_ms": {"p50": p50, "p95": _percentile(latencies, 95),
+                                 "max": round(max(latencies), 2) if latencies else None},
+            "estop_request_ms": {"p50": _percentile(requests, 50), "p95": _percentile(requests, 95)},
+            "target_p50_ms": ESTOP_TARGET_P50_MS,
+            "meets_target": p50 is not None and p50 <= ESTOP_TARGET_P50_MS,
+            "problems": problems}

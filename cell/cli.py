@@ -1,4 +1,5 @@
-"""`cell` command line: validate configs, run the cell (hardware or --sim)."""
+"""`cell` command line: validate configs, run the cell (hardware or --sim), operate a
+running cell (`cell status|start|stop|pause|resume|estop|reset`)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from pathlib import Path
 
 from cell.config import METHODS
 
-EXIT_OK, EXIT_FAILED, EXIT_CONFIG = 0, 1, 2
+EXIT_OK, EXIT_FAILED, EXIT_CONFIG, EXIT_REFUSED = 0, 1, 2, 3
 
 
 def _load(path: str):
@@ -58,11 +59,19 @@ def cmd_run(args) -> int:
     if err is not None:
         _print_problems(f"{args.config}: invalid, nothing started", err)
         return EXIT_CONFIG
+    from cell.control import ControlError, Endpoint, check_bind, parse_address, resolve_token
     from cell.runner import RunOptions, run_cell
     from cell.wiring import build_devices
     from hal.errors import UnknownDriver
 
     s = cfg.system
+    try:
+        host, port = parse_address(args.control) if args.control else (s.control.host, s.control.port)
+        endpoint = Endpoint(host, port, resolve_token(s.control.token))
+        check_bind(endpoint.host, endpoint.token)
+    except ControlError as exc:
+        print(f"cell: {exc}; nothing started", file=sys.stderr)
+        return EXIT_CONFIG
     opts = RunOptions(
         sim=args.sim,
         scenario=args.scenario if args.scenario is not None else s.sim.scenario,
@@ -87,11 +96,75 @@ def cmd_run(args) -> int:
         devices.camera = RecordingCamera(devices.camera, args.record,
                                          depth_unit_m=depth_unit_for(cfg.camera.depth_range_m[1]),
                                          camera_model=cfg.camera.model)
-    report = run_cell(cfg, devices, opts, out, echo=print)
+    try:
+        report = run_cell(cfg, devices, opts, out, echo=lambda line: print(line, flush=True),
+                          control=endpoint, wait=args.wait, handle_signals=True)
+    except ControlError as exc:
+        print(f"cell: {exc}; nothing started (another `cell run` there? pick another port "
+              f"with --control HOST:PORT)", file=sys.stderr)
+        return EXIT_FAILED
     if args.record:
         print(f"cell: recorded {devices.camera.n_frames} frame(s) to {args.record} "
               f"(play back with `driver: replay`, options: {{path: {args.record}}})")
-    return EXIT_OK if report["end_state"] in ("done", "max_cycles") else EXIT_FAILED
+    return EXIT_OK if report["end_state"] in ("done", "max_cycles", "stopped") else EXIT_FAILED
+
+
+def _client(args):
+    """The control client for --connect / --config / --token (None: message printed)."""
+    from cell.control import (DEFAULT_ADDRESS, ControlClient, ControlError, Endpoint,
+                              resolve_token)
+
+    address, configured_token = args.connect, None
+    if args.config:
+        cfg, err = _load(args.config)
+        if err is not None:
+            _print_problems(f"{args.config}: invalid", err)
+            return None
+        c = cfg.system.control
+        configured_token = c.token
+        # a server bound to every address is reached on loopback
+        host = "127.0.0.1" if c.host in ("0.0.0.0", "::", "") else c.host
+        address = address or Endpoint(host, c.port).address
+    try:
+        return ControlClient(address or DEFAULT_ADDRESS, args.token or resolve_token(configured_token),
+                             timeout_s=args.timeout)
+    except ControlError as exc:
+        print(f"cell: {exc}", file=sys.stderr)
+        return None
+
+
+def _status_line(st: dict) -> str:
+    rate = st.get("success_rate")
+    line = (f"state {st['state']}" + (f" (from {st['paused_from']})" if st.get("paused_from") else "")
+            + f", cycle {st['cycle']}, picked {st['objects_picked']} in {st['attempts']} attempt(s)"
+            + (f", success {rate:.0%}" if rate is not None else ""))
+    if st.get("pending"):
+        line += f", pending: {', '.join(st['pending'])}"
+    if st.get("end_reason"):
+        line += f" ({st['end_reason']})"
+    return line
+
+
+def cmd_operate(args) -> int:
+    from cell.control import Refused, Unreachable
+
+    client = _client(args)
+    if client is None:
+        return EXIT_CONFIG
+    with client:
+        try:
+            st = client.status() if args.command == "status" else client.command(args.command)
+        except Unreachable as exc:
+            print(f"cell {args.command}: {exc}", file=sys.stderr)
+            return EXIT_FAILED
+        except Refused as exc:
+            print(f"cell {args.command}: {exc}", file=sys.stderr)
+            return EXIT_REFUSED if exc.status_code == 409 else EXIT_FAILED
+    if args.command == "status":
+        print(json.dumps(st) if args.json else _status_line(st))
+    else:
+        print(f"cell {args.command}: accepted; {_status_line(st)}")
+    return EXIT_OK
 
 
 def cmd_emulate(args) -> int:
@@ -165,6 +238,19 @@ def cmd_bench(args) -> int:
     from cell.bench import main_bench
 
     return main_bench(args)
+
+
+def cmd_bench_control(args) -> int:
+    _, err = _load(args.config)
+    if err is not None:
+        print(f"{args.config}: invalid configuration; run `cell validate --config {args.config}`",
+              file=sys.stderr)
+        return EXIT_CONFIG
+    from cell.bench import bench_control
+
+    result = bench_control(args.config, args.trials, args.speed)
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    return EXIT_OK if result["trials"] == args.trials else EXIT_FAILED
 
 
 def _system_for(camera: str) -> Path | None:
@@ -285,7 +371,29 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", help="output folder (default runs/<config>-scenario<N>-seed<S>)")
     r.add_argument("--record", metavar="DIR", help="also record every captured frame to DIR "
                    "(cdrgp-frames-v1; replay it with `driver: replay`)")
+    r.add_argument("--wait", action="store_true", help="start idle, wait for `cell start`, keep "
+                   "serving between runs until Ctrl-C / SIGTERM")
+    r.add_argument("--control", metavar="HOST:PORT", help="serve the operator screen and API "
+                   "here (default: the system file's control: section; port 0: any free port)")
     r.set_defaults(func=cmd_run)
+
+    for name, text in (("status", "print a running cell's state (cell run serves it)"),
+                       ("start", "leave idle (or done) and begin cycling"),
+                       ("stop", "finish the current cycle to a safe state, then idle"),
+                       ("pause", "hold at the next safe point between motion steps"),
+                       ("resume", "continue from where the cell paused"),
+                       ("estop", "stop arm motion at once; nothing moves until reset"),
+                       ("reset", "clear a fault / e-stop once the arm reports healthy, then home")):
+        op = sub.add_parser(name, help=text)
+        op.add_argument("--connect", metavar="HOST:PORT", help="the cell's control API (default: "
+                        "the --config file's control: section, else 127.0.0.1:8765)")
+        op.add_argument("--config", help="system file whose control: section names the address")
+        op.add_argument("--token", help="API token (default: $CDRGP_CONTROL_TOKEN, then the "
+                        "config's control.token)")
+        op.add_argument("--timeout", type=float, default=15.0, help="seconds to wait for the reply")
+        if name == "status":
+            op.add_argument("--json", action="store_true", help="one JSON object")
+        op.set_defaults(func=cmd_operate)
 
     em = sub.add_parser("emulate", help="serve the system's device emulators on loopback")
     em.add_argument("--config", required=True)
@@ -323,6 +431,13 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--frames", type=int, default=12)
     bp.add_argument("--json", action="store_true", help="one-line JSON")
     bp.set_defaults(func=cmd_bench_perception)
+    bc = bsub.add_parser("control", help="latency from an `estop` request to the arm twin at rest "
+                         "(p50/p95 ms)")
+    bc.add_argument("--config", default="configs/system2.yaml")
+    bc.add_argument("--trials", type=int, default=10)
+    bc.add_argument("--speed", type=float, default=5.0, help="speed factor of the simulated cell")
+    bc.add_argument("--json", action="store_true", help="one-line JSON")
+    bc.set_defaults(func=cmd_bench_control)
 
     d = sub.add_parser("dataset", help="synthetic datasets from the camera twins")
     dsub = d.add_subparsers(dest="dataset", required=True)
@@ -358,6 +473,10 @@ def build_parser() -> argparse.ArgumentParser:
     et.add_argument("--checkpoint", help="network weights (default: the systems')")
     et.add_argument("--json", action="store_true", help="one-line JSON")
     et.set_defaults(func=cmd_eval_table)
+
+    from cell.calibrate import add_calibrate_parser
+
+    add_calibrate_parser(sub)
 
     sc = sub.add_parser("scenarios", help="list the simulated scenarios")
     sc.set_defaults(func=cmd_scenarios)

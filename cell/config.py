@@ -213,6 +213,15 @@ class SimCfg(Strict):
     seed: Annotated[int, Field(ge=0)] = 0
 
 
+class ControlCfg(Strict):
+    """The operator control plane of `cell run` (cell/control.py): API and HMI address.
+    A host that is not loopback needs `token` (or $CDRGP_CONTROL_TOKEN)."""
+
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 8765  # 0: any free port
+    token: str | None = None
+
+
 class SystemFile(Strict):
     name: str
     # Folder holding robots/, cameras/, grippers/ (relative to this file; default: its
@@ -228,6 +237,7 @@ class SystemFile(Strict):
     motion: MotionCfg = MotionCfg()
     cell: CellCfg = CellCfg()
     sim: SimCfg = SimCfg()
+    control: ControlCfg = ControlCfg()
 
     @model_validator(mode="after")
     def _inside_workspace(self):

@@ -1,14 +1,23 @@
 """The cell controller: runs paper Alg. 1 on real or simulated devices.
 
-The run loop is the only place that calls devices. Each state has one action that does
-one step and returns the name of the trigger to fire next; the state machine
+The run loop is the only place that drives a cycle. Each active state has one action that
+does one step and returns the name of the trigger to fire next; the state machine
 (cell/machine.py) decides where that leads. A device or planning error stops the arm and
 routes to `fault`, which only an operator `reset` leaves.
+
+Operator commands (`command()`) come from other threads (the HTTP control plane, a
+signal handler). Machine state and the command flags are guarded by one condition
+variable; the run loop holds it only to read or fire a transition, never while a step
+runs, so a command is answered at once. `estop` calls the arm driver's emergency_stop()
+from the caller's thread before touching the lock: the move ends within the driver's own
+reaction time and the step that ran it finds the state changed and fires nothing.
+`pause` and `stop` are requests the run loop honours at its next safe point.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -16,10 +25,10 @@ from typing import Callable
 import numpy as np
 
 from cell.config import SystemConfig
-from cell.machine import State, attach_machine
+from cell.machine import ACTIVE, PAUSABLE, State, attach_machine
 from cell.wiring import Devices, T_base_cam_of, pick_area_of
-from hal.base import Frame
-from hal.errors import DeviceError
+from hal.base import ArmState, Frame
+from hal.errors import DeviceError, DeviceFault
 from motion.errors import MotionError
 from motion.ik import solve_ik
 from motion.trajectory import plan_joint_move, plan_linear_move
@@ -31,8 +40,6 @@ from perception.scoring import grasp_order
 from perception.types import Detector, GraspCandidate, Instance, PointCloud
 
 log = logging.getLogger("cell")
-
-TERMINAL = (State.done, State.fault, State.estopped, State.idle)
 
 
 def tool_down_pose(xyz: np.ndarray, yaw_rad: float) -> np.ndarray:
@@ -73,8 +80,22 @@ class CycleRecord:
         return {k: v for k, v in self.__dict__.items() if k not in ("wall_start_s", "sim_start_s")}
 
 
+class CommandRefused(Exception):
+    """An operator command that is invalid in the current state (HTTP 409, CLI exit 3)."""
+
+    def __init__(self, command: str, state: State, detail: str = ""):
+        self.command, self.state = command, state
+        super().__init__(f"{command} refused in state {state.value}" + (f": {detail}" if detail else ""))
+
+
+COMMANDS = ("start", "stop", "pause", "resume", "estop", "reset")
+REST = (State.idle, State.done, State.fault, State.estopped)
+
+
 class CellController:
-    """Model of the cell state machine; `run()` drives it until done, fault or e-stop."""
+    """Model of the cell state machine. `run()` drives it (in one thread) until done,
+    fault, e-stop or a stop; with `wait` it idles between runs until `request_exit()`.
+    `command()` and `status()` may be called from any thread."""
 
     state: State
 
@@ -96,7 +117,23 @@ class CellController:
         self.end_reason = ""
         self.records: list[CycleRecord] = []
         self.transitions_log: list[tuple[float, str, str, str]] = []
-        # per-cycle working data
+        # Called (under the state lock: keep them short, never blocking) on every change
+        # an operator screen shows: transitions, finished cycles, command requests.
+        self.listeners: list[Callable[[], None]] = []
+        # operator command state, guarded by _cv
+        self._cv = threading.Condition(threading.RLock())
+        self.cycling = False  # a `start` is in effect: homing leads into the cycle
+        self.stop_requested = False
+        self.pause_requested = False
+        self.wait = False
+        self.max_cycles = cfg.system.cell.max_cycles
+        self._cycles_this_start = 0
+        self._stop_cause = "stopped"
+        self._exit_requested = False
+        self._running = False  # run() is driving the machine: start and reset need it
+        self._resetting = False
+        self._estops = 0
+        # per-cycle working data (run-loop thread only)
         self.rec: CycleRecord | None = None
         self.frame: Frame | None = None
         self.cloud: PointCloud | None = None
@@ -105,6 +142,7 @@ class CellController:
         self.approach_plan: list[JointTrajectory] = []
         attach_machine(self)
         self._actions = {
+            State.homing: self._home,
             State.capturing: self._capture,
             State.detecting: self._detect,
             State.selecting: self._select,
@@ -120,48 +158,239 @@ class CellController:
         src, dst = event.transition.source, event.transition.dest
         self.transitions_log.append((time.time(), event.event.name, src, dst))
         log.info("transition %s: %s -> %s", event.event.name, src, dst)
+        if self.state in REST:  # requests made for the run that just ended lapse with it
+            self.stop_requested = self.pause_requested = False
+        self._changed()
 
     def remember_paused_from(self, event) -> None:
         self.paused_from = self.state
 
-    # ------------------------------------------------------------ run loop
-    def run(self, max_cycles: int) -> str:
-        """Home the arm, then cycle until done / fault / e-stop / max_cycles.
-        Returns the end state name ("done", "fault", "estopped", "max_cycles")."""
+    def _changed(self) -> None:
+        for listener in self.listeners:
+            listener()
+
+    # ------------------------------------------------------------ operator commands
+    def command(self, name: str) -> dict:
+        """Apply an operator command now; raise CommandRefused when it is invalid in the
+        current state. Returns the status after it."""
+        if name not in COMMANDS:
+            raise ValueError(f"unknown command {name!r} (known: {', '.join(COMMANDS)})")
+        if name == "estop":
+            self._estop()
+        elif name == "reset":
+            self._reset()
+        else:
+            with self._cv:
+                getattr(self, f"_cmd_{name}")()
+                self._changed()
+                self._cv.notify_all()
+        return self.status()
+
+    def _refuse(self, command: str, detail: str = "") -> CommandRefused:
+        return CommandRefused(command, self.state, detail)
+
+    def _cmd_start(self) -> None:
+        if self.state not in (State.idle, State.done) or not self._running:
+            raise self._refuse("start", "start needs idle or done" if self._running else
+                               "the run has ended")
+        self.cycling = True
+        self._cycles_this_start = 0
+        self.end_reason = ""
+        self.trigger("start")
+
+    def _cmd_stop(self) -> None:
+        if self.state in (State.idle, State.done):
+            return  # already at rest: nothing to finish
+        if self.state in (State.fault, State.estopped):
+            raise self._refuse("stop", "nothing runs; `reset` clears it")
+        self.stop_requested, self.pause_requested = True, False
+        if self.state is State.paused:  # finish the interrupted cycle, then stop
+            self.trigger("resume")
+
+    def _cmd_pause(self) -> None:
+        if self.state not in ACTIVE or not self.cycling:
+            raise self._refuse("pause", "already paused" if self.state is State.paused else
+                               "no cycle is running")
+        self.pause_requested = True
+
+    def _cmd_resume(self) -> None:
+        if self.state is State.paused:
+            self.trigger("resume")
+        elif self.state in ACTIVE and self.pause_requested:
+            self.pause_requested = False  # the pause had not been reached yet: cancel it
+        else:
+            raise self._refuse("resume", "nothing is paused")
+
+    def _estop(self) -> None:
+        problem = ""
+        try:  # first, and without waiting for the lock: the driver stops the arm now
+            self.dev.arm.emergency_stop()
+        except DeviceError as exc:
+            problem = f"; the arm driver's emergency stop failed: {type(exc).__name__}: {exc}"
+            log.error("emergency stop failed: %s", exc)
+        with self._cv:
+            self._estops += 1
+            self.cycling = False
+            if self.state is not State.estopped:
+                self.fault_reason = "emergency stop by the operator" + problem
+                self.trigger("estop")
+            self._changed()
+            self._cv.notify_all()
+
+    def _reset(self) -> None:
+        with self._cv:
+            if self.state not in (State.fault, State.estopped) or self._resetting or not self._running:
+                raise self._refuse("reset", "a reset is already running" if self._resetting else
+                                   "only fault or estopped can be reset" if self._running else
+                                   "the run has ended")
+            self._resetting, estops = True, self._estops
         try:
-            self._execute([self._joint_move(self.dev.model.spec.home_rad, "home")])
-        except (DeviceError, MotionError) as exc:
-            self._to_fault(f"homing failed: {exc}")
-            return self.state.value
-        self.start()
-        while self.state not in TERMINAL:
-            if self.state is State.capturing:
-                if self.cycle >= max_cycles:
-                    self.end_reason = f"stopped after max_cycles={max_cycles}"
-                    self._finish_cycle()
-                    return "max_cycles"
+            self._confirm_arm_healthy()
+        except DeviceError as exc:
+            with self._cv:
+                self._resetting = False
+            raise self._refuse("reset", f"the arm is not healthy: {exc}") from exc
+        with self._cv:
+            self._resetting = False
+            if self._estops != estops:
+                raise self._refuse("reset", "an e-stop arrived during the reset")
+            self.fault_reason = self.end_reason = ""
+            self.cycling = False
+            self.trigger("reset")  # -> homing -> idle
+            self._cv.notify_all()
+
+    def _confirm_arm_healthy(self) -> None:
+        arm = self.dev.arm
+        arm.clear_fault(timeout_s=self.cfg.system.cell.move_timeout_s)
+        st = arm.get_status()
+        if st.state in (ArmState.FAULT, ArmState.ESTOP):
+            raise DeviceFault(f"the driver still reports {st.state.value}: {st.message}", st.error_code)
+
+    def request_exit(self) -> None:
+        """End `run()` at the next rest state: a running cycle is finished first (as by
+        `stop`); idle, done, fault or estopped end it at once."""
+        with self._cv:
+            self._exit_requested = True
+            if self.state in ACTIVE or self.state is State.paused:
+                self._cmd_stop()
+            self._changed()
+            self._cv.notify_all()
+
+    def status(self, with_arm: bool = True) -> dict:
+        """What an operator screen shows; safe from any thread. `with_arm` adds the arm's
+        readings (a driver call)."""
+        with self._cv:
+            out = {
+                "state": self.state.value,
+                "cycle": self.cycle,
+                "objects_picked": self.objects_picked,
+                "attempts": self.attempts,
+                "success_rate": round(self.objects_picked / self.attempts, 4) if self.attempts else None,
+                "end_reason": self.fault_reason or self.end_reason,
+                "pending": [n for n, on in (("stop", self.stop_requested),
+                                            ("pause", self.pause_requested)) if on],
+                "paused_from": self.paused_from.value if self.state is State.paused else None,
+                "wait": self.wait,
+                "running": self._running,
+                "system": self.cfg.system.name,
+                "sim": self.dev.sim is not None,
+            }
+        if with_arm:
+            out["arm"] = self.arm_status()
+        return out
+
+    def arm_status(self) -> dict | None:
+        try:
+            st = self.dev.arm.get_status()
+            q = self.dev.arm.get_joint_positions()
+        except DeviceError:  # not connected (yet) or the link is down: nothing to show
+            return None
+        return {"state": st.state.value, "message": st.message,
+                "joint_positions_rad": [round(float(v), 6) for v in q],
+                "joint_velocity_rad_s": [round(float(v), 6) for v in st.joint_velocity_rad_s]}
+
+    # ------------------------------------------------------------ run loop
+    def run(self, max_cycles: int, wait: bool = False) -> str:
+        """Cycle until done / fault / e-stop / a stop / max_cycles cycles after a start.
+        Without `wait` the run starts at once and returns its end ("done", "fault",
+        "estopped", "stopped", "max_cycles"); with `wait` it idles for operator commands
+        between runs and returns only after request_exit()."""
+        with self._cv:
+            self.max_cycles, self.wait, self._running = max_cycles, wait, True
+            if not wait and self.state in (State.idle, State.done):  # not after an early e-stop
+                self._cmd_start()
+        while True:
+            with self._cv:
+                state = self._next_step()
+                if state is None:
+                    self._running = False
+                    self._changed()
+                    return self._end_name()
+                if state is State.capturing:
+                    self._cycles_this_start += 1
+            if state not in ACTIVE:  # an e-stop or a fault left this cycle's record open
+                self._close_record(state.value, self.fault_reason)
+                continue
+            if state is State.capturing:
                 self._begin_cycle()
             try:
-                trigger = self._actions[self.state]()
+                trigger = self._actions[state]()
             except (DeviceError, MotionError, PerceptionError) as exc:
-                self._to_fault(f"{self.state.value}: {type(exc).__name__}: {exc}")
-                break
-            if trigger == "retreated" or trigger == "nothing_left":
+                self._to_fault(state, f"{state.value}: {type(exc).__name__}: {exc}")
+                continue
+            if trigger in ("retreated", "nothing_left"):
                 self._finish_cycle()
-            self.trigger(trigger)
-        return self.state.value
+            with self._cv:
+                if self.state is state:  # else an operator e-stop overtook this step
+                    self.trigger(trigger)
 
-    def _to_fault(self, reason: str) -> None:
-        self.fault_reason = reason
-        log.error("fault: %s", reason)
+    def _next_step(self) -> State | None:
+        """Under the lock: honour pending requests at a safe point, wait while at rest;
+        return the state to act in, or None when the run is over."""
+        while True:
+            state = self.state
+            if state not in ACTIVE and self.rec is not None and state is not State.paused:
+                return state
+            if state in PAUSABLE and self.pause_requested:
+                self.pause_requested = False
+                self.trigger("pause")
+                continue
+            if state is State.capturing and (self.stop_requested or
+                                             self._cycles_this_start >= self.max_cycles):
+                self._stop_cause = "stopped" if self.stop_requested else "max_cycles"
+                if not self.stop_requested:
+                    self.end_reason = f"stopped after max_cycles={self.max_cycles}"
+                self.cycling = False
+                self.trigger("stopped")
+                continue
+            if state in ACTIVE:
+                return state
+            if state is not State.paused and (self._exit_requested or not self.wait):
+                return None
+            self._cv.wait()
+
+    def _end_name(self) -> str:
+        return self._stop_cause if self.state is State.idle else self.state.value
+
+    def _to_fault(self, state: State, reason: str) -> None:
         try:
             self.dev.arm.stop()
         except DeviceError as exc:  # the arm may be the faulty device; keep the first reason
             log.error("stop after fault failed: %s", exc)
+        with self._cv:
+            if self.state is not state:  # an e-stop ended the step: not a fault of its own
+                log.info("%s ended by %s: %s", state.value, self.state.value, reason)
+                return
+            self.fault_reason = reason
+            self.cycling = False
+            self.trigger("fail")
+        log.error("fault: %s", reason)
+        self._close_record("fault", reason)
+
+    def _close_record(self, outcome: str, reason: str) -> None:
         if self.rec is not None:
-            self.rec.outcome, self.rec.reason = "fault", reason
+            self.rec.outcome, self.rec.reason = outcome, reason
             self._finish_cycle()
-        self.fail()
 
     def _sim_time(self) -> float | None:
         return None if self.dev.sim is None else self.dev.sim.sim_time_s
@@ -179,9 +408,11 @@ class CellController:
         if rec.sim_start_s is not None:
             rec.sim_s = round(self._sim_time() - rec.sim_start_s, 4)
         self.records.append(rec)
+        self.rec = None
         if self.on_cycle is not None:
             self.on_cycle(rec, self)
-        self.rec = None
+        with self._cv:
+            self._changed()
 
     # ------------------------------------------------------------ motion helpers
     def _timed_plan(self, fn, *args, **kwargs):
@@ -234,6 +465,10 @@ class CellController:
         return [s for s in self.spots if s.given_up]
 
     # ------------------------------------------------------------ state actions
+    def _home(self) -> str:
+        self._execute([self._joint_move(self.dev.model.spec.home_rad, "home")])
+        return "homed"
+
     def _capture(self) -> str:
         self.frame = self.dev.camera.capture(timeout_s=5.0)
         return "captured"

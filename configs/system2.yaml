@@ -54,3 +54,6 @@ sim:
   speed_factor: 25.0
   scenario: 1
   seed: 0
+control:  # `cell run` serves the operator screen and API here (`cell status --config ...`)
+  host: 127.0.0.1  # another address needs `token:` (or $CDRGP_CONTROL_TOKEN)
+  port: 8766

@@ -32,9 +32,11 @@ def _run(name: str, scenario: int, seed: int, out, on_cycle=None, mutate=None, m
 def test_cli_clears_scenario_1(name, tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "cell.cli", "run", "--config", str(CONFIGS / name), "--sim",
-                           "--scenario", "1", "--seed", "0", "--speed", "inf", "--out", str(out)],
+                           "--scenario", "1", "--seed", "0", "--speed", "inf", "--out", str(out),
+                           "--control", "127.0.0.1:0"],
                           capture_output=True, text=True, cwd=REPO, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "control API on http://127.0.0.1:" in proc.stdout  # served while it runs
     report = json.loads((out / "report.json").read_text())
     assert report["end_state"] == "done"
     assert report["objects_picked"] == report["objects_total"] >= 5

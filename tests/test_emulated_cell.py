@@ -119,7 +119,7 @@ def test_cell_emulate_and_cell_run_from_the_command_line(tmp_path):
                 break
         assert "emulate: ready" in lines[-1], "".join(lines)
         run = subprocess.run([sys.executable, "-m", "cell.cli", "run", "--config", str(wired),
-                              "--out", str(tmp_path / "run")], cwd=REPO, env=env,
+                              "--control", "127.0.0.1:0", "--out", str(tmp_path / "run")], cwd=REPO, env=env,
                              capture_output=True, text=True, timeout=240)
         assert run.returncode == 0, run.stdout + run.stderr
         report = json.loads((tmp_path / "run" / "report.json").read_text())
@@ -140,7 +140,7 @@ def test_run_against_an_absent_controller_fails_within_its_timeout(tmp_path, con
                     .replace('options: {serial: ""}', f"options: {{path: {tmp_path}}}"))
     t0 = time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "cell.cli", "run", "--config", str(path),
-                           "--out", str(tmp_path / "run")], cwd=REPO, capture_output=True,
+                           "--control", "127.0.0.1:0", "--out", str(tmp_path / "run")], cwd=REPO, capture_output=True,
                           text=True, timeout=120)
     assert time.monotonic() - t0 < 60
     assert proc.returncode == 1 and "Traceback" not in proc.stderr + proc.stdout

@@ -1,12 +1,13 @@
 import pytest
 from transitions import MachineError
 
-from cell.machine import CYCLE_STATES, State, attach_machine
+from cell.machine import CYCLE_STATES, State, attach_machine, describe_machine
 
 
 class Model:
     def __init__(self):
         self.paused_from = None
+        self.cycling = True
         self.log = []
         attach_machine(self)
 
@@ -19,6 +20,7 @@ class Model:
 
 def walk_to(m, target: State):
     m.start()
+    m.homed()
     for trig in ("captured", "detected", "selected", "approached", "caught", "lifted", "placed"):
         if m.state is target:
             return
@@ -32,7 +34,8 @@ def test_a_full_cycle_and_the_end_of_alg1():
     assert m.state is State.capturing
     m.captured(), m.detected(), m.nothing_left()
     assert m.state is State.done
-    assert m.log[0] == ("start", "idle", "capturing") and len(m.log) == 12
+    assert m.log[:2] == [("start", "idle", "homing"), ("homed", "homing", "capturing")]
+    assert len(m.log) == 13
 
 
 def test_a_miss_retreats_and_recaptures():
@@ -53,16 +56,43 @@ def test_resume_returns_to_the_state_that_was_paused(where):
     assert m.state is where
 
 
+@pytest.mark.parametrize("where", [State.idle, State.homing, State.done])
+def test_pause_is_only_honoured_in_a_cycle(where):
+    m = Model()
+    if where is State.homing:
+        m.start()
+    elif where is State.done:
+        walk_to(m, State.selecting)
+        m.nothing_left()
+    assert m.state is where
+    with pytest.raises(MachineError):
+        m.pause()
+
+
+def test_stop_takes_effect_only_where_a_cycle_begins():
+    m = Model()
+    walk_to(m, State.approaching)
+    with pytest.raises(MachineError):
+        m.stopped()  # mid-cycle: the cycle is finished first
+    for trig in ("approached", "caught", "lifted", "placed", "retreated"):
+        m.trigger(trig)
+    m.stopped()
+    assert m.state is State.idle
+    m.start()
+    assert m.state is State.homing
+
+
 @pytest.mark.parametrize("where", [State.idle, State.approaching, State.paused, State.done])
 def test_estop_from_anywhere_and_only_reset_leaves_it(where):
     m = Model()
     if where is State.paused:
         walk_to(m, State.lifting)
         m.pause()
+    elif where is State.done:
+        walk_to(m, State.selecting)
+        m.nothing_left()
     elif where is not State.idle:
         walk_to(m, State.approaching)
-        if where is State.done:
-            m.estop(), m.reset(), m.start(), m.captured(), m.detected(), m.nothing_left()
     assert m.state is where
     m.estop()
     with pytest.raises(MachineError):
@@ -70,7 +100,10 @@ def test_estop_from_anywhere_and_only_reset_leaves_it(where):
     with pytest.raises(MachineError):
         m.resume()
     m.reset()
-    assert m.state is State.idle
+    assert m.state is State.homing  # a reset homes the arm ...
+    m.cycling = False
+    m.homed()
+    assert m.state is State.idle  # ... and then waits for a start
 
 
 def test_fault_needs_reset_and_invalid_triggers_are_refused():
@@ -80,7 +113,19 @@ def test_fault_needs_reset_and_invalid_triggers_are_refused():
     assert m.state is State.fault
     with pytest.raises(MachineError):
         m.retreated()
-    m.reset()
+    m.cycling = False
+    m.reset(), m.homed()
     assert m.state is State.idle
     with pytest.raises(MachineError):
         m.reset()  # nothing to reset from idle
+
+
+def test_the_description_has_every_state_and_edge():
+    d = describe_machine()
+    assert d["states"] == [s.value for s in State] and d["initial"] == "idle"
+    edges = {(t["trigger"], t["source"], t["dest"]) for t in d["transitions"]}
+    assert ("estop", "*", "estopped") in edges and ("stopped", "capturing", "idle") in edges
+    assert {("homed", "homing", "capturing"), ("homed", "homing", "idle")} <= edges
+    assert {("resume", "paused", s.value) for s in CYCLE_STATES} <= edges
+    used = {t["source"] for t in d["transitions"]} | {t["dest"] for t in d["transitions"]}
+    assert used - {"*"} == set(d["states"])
