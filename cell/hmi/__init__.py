@@ -1,0 +1,1 @@
+"""Static files of the operator screen (served by cell.control)."""
