@@ -24,6 +24,13 @@ def _load(path: str):
         return None, exc
 
 
+def _scenario_seed(args, cfg) -> tuple[int, int]:
+    """--scenario / --seed, defaulting to the system file's `sim:` section."""
+    sim = cfg.system.sim
+    return (args.scenario if args.scenario is not None else sim.scenario,
+            args.seed if args.seed is not None else sim.seed)
+
+
 def _print_problems(header: str, err) -> None:
     print(f"{header} ({len(err.problems)} problem(s))")
     for p in err.problems:
@@ -72,10 +79,11 @@ def cmd_run(args) -> int:
     except ControlError as exc:
         print(f"cell: {exc}; nothing started", file=sys.stderr)
         return EXIT_CONFIG
+    scenario, seed = _scenario_seed(args, cfg)
     opts = RunOptions(
         sim=args.sim,
-        scenario=args.scenario if args.scenario is not None else s.sim.scenario,
-        seed=args.seed if args.seed is not None else s.sim.seed,
+        scenario=scenario,
+        seed=seed,
         max_cycles=args.max_cycles or s.cell.max_cycles,
         speed_factor=args.speed if args.speed is not None else s.sim.speed_factor,
     )
@@ -177,11 +185,10 @@ def cmd_emulate(args) -> int:
 
     from cell.emulate import EmulateError, serve, start_emulators
 
-    s = cfg.system
     try:
-        cell = start_emulators(cfg, scenario=args.scenario or s.sim.scenario,
-                               seed=args.seed if args.seed is not None else s.sim.seed,
-                               speed_factor=args.speed or s.sim.speed_factor,
+        scenario, seed = _scenario_seed(args, cfg)
+        cell = start_emulators(cfg, scenario=scenario, seed=seed,
+                               speed_factor=args.speed or cfg.system.sim.speed_factor,
                                vendor_ports=not args.ephemeral_ports,
                                replay=Path(args.replay) if args.replay else None)
     except EmulateError as exc:
@@ -217,11 +224,10 @@ def cmd_record(args) -> int:
     from cell.record import record_frames
     from hal.errors import DeviceError
 
-    s = cfg.system
     try:
+        scenario, seed = _scenario_seed(args, cfg)
         summary = record_frames(cfg, sim=args.sim, frames=args.frames, out=Path(args.out),
-                                scenario=args.scenario or s.sim.scenario,
-                                seed=args.seed if args.seed is not None else s.sim.seed)
+                                scenario=scenario, seed=seed)
     except (DeviceError, ValueError) as exc:
         print(f"cell record: {exc}", file=sys.stderr)
         return EXIT_FAILED
