@@ -41,6 +41,7 @@ from motion.trajectory import plan_joint_move, plan_linear_move
 from motion.types import JointTrajectory
 
 STALE_FEEDBACK_S = 0.5  # no packet for this long = the stream is lost
+CLEAR_SETTLE_S = 1.0  # how long clear_fault() waits for the controller to report ENABLED
 
 
 @register("arm", "dobot")
@@ -396,7 +397,12 @@ class DobotArm(Arm, ToolIO):
         self._command("Stop")
         self._command("ClearError")
         enable = self._command("EnableRobot", check=False)
-        fb = self._settled_feedback(time.monotonic() + timeout_s)
+        # The controller takes a few feedback cycles to leave the error mode after
+        # ClearError + EnableRobot: wait for ENABLED, but not for long if it stays faulted.
+        deadline = time.monotonic() + min(timeout_s, CLEAR_SETTLE_S)
+        fb = self._settled_feedback(deadline)
+        while fb.robot_mode != dp.RobotMode.ENABLED and time.monotonic() < deadline:
+            fb = self._feedback(self.timeout_s, newer_than=time.monotonic())
         if enable.error_id != dp.ERR_OK or fb.robot_mode != dp.RobotMode.ENABLED:
             raise self._latch_controller_fault(
                 f"still unhealthy after clear: EnableRobot ErrorID {enable.error_id}, "
