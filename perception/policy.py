@@ -7,7 +7,7 @@ SSGC-Seg foreground (eq. 1–2) → Geo-Clustering → ScoreNet‡ (eq. 5).
 |---------------------|--------------------------------------------------------------------|
 | "pointgroup"        | PointGroup distance clustering of the foreground, original coords  |
 | "pbnet"             | PBNet binary clustering of the foreground, original coords (paper) |
-| "cdrgp"             | "pbnet" + splitting of touching objects (perception.contact)       |
+| "cdrgp"             | "pointgroup" + splitting of touching objects (perception.contact)  |
 | "closed_pointgroup" | closed-set PointGroup dual set per class + NMS (Table 1 only)      |
 | "closed_pbnet"      | closed-set PBNet per class in shifted coords (Table 1 only)        |
 
