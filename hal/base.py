@@ -130,9 +130,11 @@ class Arm(Device):
 
     def execute(self, trajectory: JointTrajectory, timeout_s: float) -> MoveResult:
         """Run `trajectory` to the end (blocking); raises SafetyViolation before moving
-        if any sample leaves the joint limits or the workspace box."""
+        if any sample leaves the joint limits or the workspace box, or the trajectory does
+        not start at the measured joint positions."""
         self._require_connected()
-        problem = self.safety.check_trajectory(trajectory)
+        problem = (self.safety.check_trajectory(trajectory)
+                   or self.safety.check_start(trajectory, self.get_joint_positions()))
         if problem is not None:
             raise SafetyViolation(problem)
         return self._execute(trajectory, timeout_s)

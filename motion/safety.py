@@ -11,6 +11,8 @@ import numpy as np
 from motion.robot import N_JOINTS, RobotModel
 from motion.types import JointLimits, JointTrajectory, WorkspaceBox
 
+START_TOL_RAD = 1e-3  # how far a trajectory's first sample may be from the measured joints
+
 POSITION_TOL_RAD = 1e-6  # float round-off of planned samples that end on a limit
 VELOCITY_TOL = 0.01  # relative: finite-difference velocities may graze the limit
 _AXES = "xyz"
@@ -50,6 +52,18 @@ class SafetyLimits:
                 return f"TCP {_AXES[i]}={p[i]:.3f} m below workspace min {lo[i]:.3f} m"
             if p[i] > hi[i]:
                 return f"TCP {_AXES[i]}={p[i]:.3f} m above workspace max {hi[i]:.3f} m"
+        return None
+
+    def check_start(self, traj: JointTrajectory, q_measured_rad: np.ndarray) -> str | None:
+        """A trajectory must start at the measured joints: a real arm would lurch to its
+        first sample."""
+        if len(traj.t_s) == 0:
+            return f"{traj.label or 'trajectory'}: no samples"
+        offset = float(np.max(np.abs(np.asarray(traj.q_rad[0], dtype=float)
+                                     - np.asarray(q_measured_rad, dtype=float))))
+        if not offset <= START_TOL_RAD:
+            return (f"trajectory {traj.label!r} starts {offset:.4f} rad away from the arm's "
+                    f"measured joint positions (tolerance {START_TOL_RAD} rad)")
         return None
 
     def check_trajectory(self, traj: JointTrajectory) -> str | None:

@@ -22,7 +22,6 @@ from motion.trajectory import plan_linear_move
 from motion.types import JointTrajectory
 from simulators.context import SimContext
 
-START_TOL_RAD = 1e-3  # a trajectory must start where the arm is, or a real arm would lurch
 
 
 @register("arm", "sim")
@@ -56,12 +55,6 @@ class SimArm(Arm):
     def _execute(self, trajectory: JointTrajectory, timeout_s: float) -> MoveResult:
         with self._lock:
             self._raise_if_unhealthy()
-            offset = float(np.max(np.abs(trajectory.q_rad[0] - self._q)))
-            if offset > START_TOL_RAD:
-                raise SafetyViolation(
-                    f"trajectory {trajectory.label!r} starts {offset:.4f} rad away from the "
-                    f"arm's current joint positions (tolerance {START_TOL_RAD} rad)"
-                )
             self._halt.clear()
             self._state = ArmState.MOVING
         wall_start = time.monotonic()

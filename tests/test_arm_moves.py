@@ -8,7 +8,7 @@ import pytest
 from cell.config import load_system
 from cell.wiring import workspace_of
 from hal.arms.moves import (
-    JOINT_LINE_TOL_RAD, check_start, checked_line, chord_deviation, controller_moves,
+    JOINT_LINE_TOL_RAD, checked_line, chord_deviation, controller_moves,
     decimate, is_tcp_line, speed_percent,
 )
 from hal.errors import SafetyViolation
@@ -121,13 +121,6 @@ def test_speed_percent_stretches_the_full_speed_move_and_clamps():
     assert speed_percent(1.0, 1000.0) == 1.0  # the controller's slowest
     assert speed_percent(0.0, 0.0) == 1.0
     assert speed_percent(1.0, 0.0) == 100.0
-
-
-def test_start_check_refuses_a_trajectory_away_from_the_measured_joints():
-    traj = plan_joint_move(Q0, Q0 + DQ, LIMITS, label="reach")
-    check_start(traj, Q0 + 5e-4)  # within 1e-3 rad
-    with pytest.raises(SafetyViolation, match=r"'reach' starts 0\.0020 rad away"):
-        check_start(traj, Q0 + [0, 0, 0.002, 0, 0, 0])
 
 
 def test_checked_line_plans_the_line_and_refuses_one_leaving_the_workspace():

@@ -110,6 +110,16 @@ def test_joint_limit_breach_inside_a_trajectory_is_refused():
         f"trajectory sample 5 at t={traj.t_s[5]:.3f} s: joint 3 = 2.850 rad outside")
 
 
+def test_trajectory_must_start_at_the_measured_joints():
+    safety = safety_for("system2")
+    m = MODELS["dobot_cr5"]
+    traj = plan_joint_move(m.home_rad, m.home_rad + 0.3, m.limits, label="reach")
+    assert safety.check_start(traj, m.home_rad + 5e-4) is None  # within 1e-3 rad
+    assert safety.check_start(traj, m.home_rad + [0, 0, 0.002, 0, 0, 0]).startswith(
+        "trajectory 'reach' starts 0.0020 rad away")
+    assert "nan" in safety.check_start(traj, np.full(6, np.nan))
+
+
 def test_malformed_trajectories_are_refused():
     safety = safety_for("system1")
     q = np.tile(MODELS["elite_ec66"].home_rad, (3, 1))

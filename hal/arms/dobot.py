@@ -29,8 +29,7 @@ import time
 import numpy as np
 
 from hal.arms import dobot_protocol as dp
-from hal.arms.moves import (ControllerMove, check_start, checked_line, controller_moves,
-                            speed_percent)
+from hal.arms.moves import ControllerMove, checked_line, controller_moves, speed_percent
 from hal.base import Arm, ArmState, ArmStatus, MoveResult, ToolIO
 from hal.errors import ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, ProtocolError
 from hal.net import close_socket, connect_with_backoff, recv_before
@@ -276,7 +275,6 @@ class DobotArm(Arm, ToolIO):
     # ------------------------------------------------------------ motion
     def _execute(self, trajectory: JointTrajectory, timeout_s: float) -> MoveResult:
         self._require_ready()
-        check_start(trajectory, self.get_joint_positions())
         moves = controller_moves(trajectory, self.model)
         full, q_prev = 0.0, np.asarray(trajectory.q_rad[0], dtype=float)
         for m in moves:

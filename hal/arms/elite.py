@@ -48,9 +48,7 @@ from hal.arms.elite_protocol import (
     RobotState, as_bool, as_int, build_request, joints_from_wire, joints_to_wire, monitor_size,
     parse_reply, pose_to_wire, unpack_monitor,
 )
-from hal.arms.moves import (
-    ControllerMove, check_start, checked_line, controller_moves, speed_percent,
-)
+from hal.arms.moves import ControllerMove, checked_line, controller_moves, speed_percent
 from hal.base import Arm, ArmState, ArmStatus, MoveResult, ToolIO
 from hal.errors import (
     ConnectionLost, DeviceError, DeviceFault, DeviceTimeout, ProtocolError, SafetyViolation,
@@ -145,7 +143,6 @@ class EliteArm(Arm, ToolIO):
         deadline = time.monotonic() + timeout_s
         self._stop_requested.clear()
         start = self._ready_for_motion(deadline)
-        check_start(trajectory, start.q_rad)
         end = start
         for move in self._vendor_moves(trajectory):
             if self._stop_requested.is_set():

@@ -43,7 +43,6 @@ from motion.safety import SafetyLimits
 from motion.trajectory import plan_linear_move
 from motion.types import JointTrajectory
 
-START_TOL_RAD = 1e-3  # a trajectory must start at the measured joints (as SimArm)
 JOINT_LINE_TOL_RAD = 1e-3
 TCP_LINE_TOL_M = 1e-3
 TCP_LINE_TOL_RAD = 1e-2
@@ -56,18 +55,6 @@ class ControllerMove:
     kind: Literal["joint", "linear"]  # a linear move keeps the TCP on a straight line
     q_goal_rad: np.ndarray  # (6,)
     duration_s: float  # planned duration of this part of the trajectory
-
-
-def check_start(trajectory: JointTrajectory, q_measured_rad: np.ndarray,
-                tol_rad: float = START_TOL_RAD) -> None:
-    """SafetyViolation unless the trajectory starts at the measured joints (a real arm
-    would lurch to the first sample)."""
-    offset = float(np.max(np.abs(np.asarray(trajectory.q_rad[0], dtype=float)
-                                 - q_measured_rad)))
-    if offset > tol_rad:
-        raise SafetyViolation(
-            f"trajectory {trajectory.label!r} starts {offset:.4f} rad away from the arm's "
-            f"measured joint positions (tolerance {tol_rad} rad); nothing was sent")
 
 
 def controller_moves(trajectory: JointTrajectory, model: RobotModel,
