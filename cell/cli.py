@@ -24,6 +24,14 @@ def _load(path: str):
         return None, exc
 
 
+def _load_to_start(path: str):
+    """The validated config, or None after printing every problem (nothing is started)."""
+    cfg, err = _load(path)
+    if err is not None:
+        _print_problems(f"{path}: invalid, nothing started", err)
+    return cfg
+
+
 def _scenario_seed(args, cfg) -> tuple[int, int]:
     """--scenario / --seed, defaulting to the system file's `sim:` section."""
     sim = cfg.system.sim
@@ -62,9 +70,8 @@ def _setup_logging(out: Path) -> None:
 
 
 def cmd_run(args) -> int:
-    cfg, err = _load(args.config)
-    if err is not None:
-        _print_problems(f"{args.config}: invalid, nothing started", err)
+    cfg = _load_to_start(args.config)
+    if cfg is None:
         return EXIT_CONFIG
     from cell.control import ControlError, Endpoint, check_bind, parse_address, resolve_token
     from cell.runner import RunOptions, run_cell
@@ -176,9 +183,8 @@ def cmd_operate(args) -> int:
 
 
 def cmd_emulate(args) -> int:
-    cfg, err = _load(args.config)
-    if err is not None:
-        _print_problems(f"{args.config}: invalid, nothing started", err)
+    cfg = _load_to_start(args.config)
+    if cfg is None:
         return EXIT_CONFIG
     import signal
     import threading
@@ -217,9 +223,8 @@ def cmd_emulate(args) -> int:
 
 
 def cmd_record(args) -> int:
-    cfg, err = _load(args.config)
-    if err is not None:
-        _print_problems(f"{args.config}: invalid, nothing started", err)
+    cfg = _load_to_start(args.config)
+    if cfg is None:
         return EXIT_CONFIG
     from cell.record import record_frames
     from hal.errors import DeviceError
