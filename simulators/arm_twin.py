@@ -12,13 +12,12 @@ import time
 
 import numpy as np
 
+from hal.arms.moves import checked_line
 from hal.base import Arm, ArmState, ArmStatus, MoveResult
-from hal.errors import DeviceFault, DeviceTimeout, SafetyViolation
+from hal.errors import DeviceFault, DeviceTimeout
 from hal.registry import register
-from motion.errors import MotionError
 from motion.robot import RobotModel
 from motion.safety import SafetyLimits
-from motion.trajectory import plan_linear_move
 from motion.types import JointTrajectory
 from simulators.context import SimContext
 
@@ -83,13 +82,10 @@ class SimArm(Arm):
         return MoveResult(completed=True, duration_s=trajectory.duration_s)
 
     def _move_linear(self, T_base_tcp_goal: np.ndarray, speed_m_s: float, timeout_s: float) -> MoveResult:
-        """Like a controller's native linear move: plan the line here, then run it through
-        `execute`, which checks every sample against the limits and the box."""
-        try:
-            trajectory = plan_linear_move(self.model, self.get_joint_positions(), T_base_tcp_goal,
-                                          self.model.limits, speed_m_s, label="move_linear")
-        except MotionError as exc:
-            raise SafetyViolation(f"linear move refused: {exc}") from exc
+        """Like a controller's native linear move: plan and check the line here (as the
+        vendor drivers do), then run it through `execute`."""
+        trajectory = checked_line(self.model, self.safety, self.get_joint_positions(),
+                                  T_base_tcp_goal, speed_m_s)
         return self.execute(trajectory, timeout_s)
 
     def _halted(self, trajectory: JointTrajectory, reached_s: float) -> MoveResult:
