@@ -13,6 +13,9 @@ instance cues that are not distance:
 - a shape prior: a planar patch that is not a rectangle but two (an L, a T, a notched
   rectangle: the coplanar faces of touching blocks of different sizes) is cut along the
   seam, and the two pieces never merge again;
+- support faces: an object standing on another's top face lies wholly above that
+  horizontal face, which shows around it (`split_stacked`) — a height cut, the only cue
+  where the two objects' side faces are flush and join into one smooth patch;
 - predicted centres, only where they can be right: the network's offsets o_i (point →
   instance centre) group points by the mean-shift mode of their (neighbour-averaged)
   predicted centre p + o, and adjacent parts whose predicted centres disagree by more
@@ -40,7 +43,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from perception.clustering import checked_offsets, pointgroup_cluster, proposals_of
 from perception.errors import checked_points
-from perception.types import PerceptionParams
+from perception.types import PerceptionParams, TablePlane
 
 # Base +z stands for the table normal: the table is levelled within a few degrees
 # (perception.baseline.MAX_TABLE_TILT_RAD), plenty to tell tops from sides.
@@ -521,15 +524,99 @@ def _gated_offset_split(p: np.ndarray, geometric: np.ndarray, with_offsets: np.n
     return np.unique(out, return_inverse=True)[1]
 
 
+def _is_horizontal_plane(p: np.ndarray, normals: np.ndarray, params: PerceptionParams) -> bool:
+    """Whether a patch is a flat face seen from above: its (unoriented) normals within
+    `contact_support_angle_deg` of UP (median) and its points within
+    `contact_planar_rms_m` (RMS) of their plane."""
+    if np.median(np.abs(normals @ UP)) < np.cos(np.deg2rad(params.contact_support_angle_deg)):
+        return False
+    centred = p - p.mean(axis=0)
+    return bool(np.sqrt(max(np.linalg.eigvalsh(centred.T @ centred)[0], 0.0) / len(p))
+                <= params.contact_planar_rms_m)
+
+
+def _inside_hull(hull: ConvexHull, xy: np.ndarray) -> np.ndarray:
+    """Whether each point (N, 2) lies inside the 2-D convex hull."""
+    return np.all(xy @ hull.equations[:, :2].T + hull.equations[:, 2] <= 1e-9, axis=1)
+
+
+def split_stacked(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
+                  height_m: np.ndarray, params: PerceptionParams) -> np.ndarray | None:
+    """Where ONE segment is an object standing on another's top face, True for the
+    points of the object on top (of the lowest such face); None when it is none.
+
+    A stacked object rests on its support's top face: a horizontal planar patch at height
+    h (`_is_horizontal_plane`), with the object wholly above it — points higher than
+    h + `contact_support_clear_m` (or three times the face's height noise), rising `contact_support_min_rise_m` or more — while
+    most of the visible face (`contact_support_min_outside`) lies outside the top view of
+    what is above it: the support's top around the object. That last test tells a
+    support from the floor of a cup or bowl, which lies inside the walls above it. The
+    cut is a height cut, so the flush side faces that join a stacked pair into one smooth
+    patch (and defeat LCCP) do not matter to it. `height_m` is each point's height above
+    the table."""
+    patch = region_growing(p, normals, curvature, params.contact_adjacency_m,
+                           np.deg2rad(params.contact_angle_deg), params.contact_max_curvature)
+    best: tuple[float, np.ndarray] | None = None
+    for k in np.unique(patch[patch >= 0]):
+        face = np.flatnonzero(patch == k)
+        if (len(face) < params.contact_min_part_points
+                or not _is_horizontal_plane(p[face], normals[face], params)):
+            continue
+        h = float(np.median(height_m[face]))
+        if best is not None and h >= best[0]:
+            continue
+        # Above the face's own noise band; the face itself stays with the support.
+        clear = max(params.contact_support_clear_m, 3.0 * float(np.std(height_m[face])))
+        top = height_m > h + clear
+        top[face] = False
+        n_top = int(np.count_nonzero(top))
+        if (min(n_top, len(p) - n_top) < 2 * params.contact_min_part_points
+                or height_m[top].max() - h < params.contact_support_min_rise_m):
+            continue
+        try:
+            top_view = ConvexHull(p[top, :2])
+        except QhullError:  # what is above is a line in top view: no footprint to judge
+            continue
+        if np.mean(~_inside_hull(top_view, p[face, :2])) >= params.contact_support_min_outside:
+            best = (h, top)
+    return None if best is None else best[1]
+
+
+def split_stacks(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
+                 height_m: np.ndarray, segments: np.ndarray,
+                 params: PerceptionParams) -> np.ndarray:
+    """`split_stacked` applied to every segment (labels 0..K−1), and again to both
+    pieces of every cut until none splits (a tower of three or more)."""
+    out = segments.copy()
+    todo = [int(k) for k in np.unique(segments)]
+    next_label = int(segments.max()) + 1
+    while todo:
+        g = todo.pop()
+        members = np.flatnonzero(out == g)
+        if len(members) < 4 * params.contact_min_part_points:
+            continue
+        top = split_stacked(p[members], normals[members], curvature[members], height_m[members],
+                            params)
+        if top is None:
+            continue
+        out[members[top]] = next_label
+        todo += [g, next_label]
+        next_label += 1
+    return np.unique(out, return_inverse=True)[1]
+
+
 def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None, params: PerceptionParams,
-                  seen_sizes_m: np.ndarray | None = None) -> np.ndarray:
+                  seen_sizes_m: np.ndarray | None = None,
+                  table: TablePlane | None = None) -> np.ndarray:
     """Method `cdrgp`: PointGroup clusters (original coordinates), each split into its
     touching objects by `split_touching` — by surface shape always, by the network's
-    offsets where `_gated_offset_split` accepts them. Labels (N,), −1 = unclustered.
+    offsets where `_gated_offset_split` accepts them — and its stacked objects by
+    `split_stacks`. Labels (N,), −1 = unclustered.
 
     `offset_m` (N, 3) are the network's point → centre offsets, or None to split by
     surface shape alone; `seen_sizes_m` (S, 3) the dimensions of the training classes
-    (without them offsets are never used)."""
+    (without them offsets are never used); `table` the fitted table top (without it
+    stacks are not split: heights are measured from it)."""
     p = checked_points(p, 3, "foreground points")
     if offset_m is not None:
         offset_m = checked_offsets(offset_m, p)
@@ -550,6 +637,9 @@ def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None, params: Perception
             cut = split_touching(p[members], normals[local], curvature[local], offset_m[members],
                                  params)
             seg = _gated_offset_split(p[members], seg, cut, seen, params)
+        if table is not None:
+            seg = split_stacks(p[members], normals[local], curvature[local],
+                               table.height_above(p[members]), seg, params)
         out[members] = seg + n_used
         n_used += int(seg.max()) + 1
     return out

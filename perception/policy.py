@@ -156,7 +156,7 @@ class PolicyDetector(TablePlaneMemory):
             labels = pbnet_cluster(q, P.pbnet_radius_m, P.d_theta, P.pbnet_min_fraction,
                                    P.pbnet_vote_radius_m)
         else:
-            labels = cdrgp_cluster(q, offset_m[fg_idx], P, class_sizes_m())
+            labels = cdrgp_cluster(q, offset_m[fg_idx], P, class_sizes_m(), self._plane)
         return [fg_idx[members] for members in proposals_of(labels)]
 
     def _fit_table(self, p_crop: np.ndarray, voxels: np.ndarray, voxel_of_point: np.ndarray,

@@ -126,6 +126,14 @@ class PerceptionParams:
     contact_rect_cell_m: float = 0.0025
     contact_rect_min_fill: float = 0.9
     contact_rect_max_whole_fill: float = 0.85
+    # Stacks (perception.contact.split_stacked): a support's top face has its normals
+    # within contact_support_angle_deg of up; the object on it is what lies higher than
+    # contact_support_clear_m (or 3 σ of the face's heights) above the face and rises contact_support_min_rise_m over
+    # it, and contact_support_min_outside of the face lies outside its top view.
+    contact_support_angle_deg: float = 20.0
+    contact_support_clear_m: float = 0.0015
+    contact_support_min_rise_m: float = 0.01
+    contact_support_min_outside: float = 0.5
     contact_min_part_points: int = 15  # smaller parts join their neighbour after the merge
 
 

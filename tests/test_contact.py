@@ -16,11 +16,11 @@ import pytest
 from perception.clustering import pbnet_cluster, proposals_of
 from perception.contact import (UP, cdrgp_cluster, estimate_normals, is_block_row,
                                 mean_shift_modes, offset_gain, orient_normals, rectangle_cut,
-                                region_growing)
+                                region_growing, split_stacked)
 from perception.dataset import class_sizes_m
 from perception.errors import InvalidInput
 from perception.evaluation.ap import evaluate
-from perception.types import PerceptionParams
+from perception.types import PerceptionParams, TablePlane
 from cell.wiring import capture_rig_of_system as rig_of_system
 from simulators.dataset import render_scene
 from simulators.scenarios import make_world
@@ -262,3 +262,40 @@ def test_touching_blocks_are_split_on_both_cameras(system):
 @pytest.mark.parametrize("system", [1, 2])
 def test_blocks_apart_stay_whole_on_both_cameras(system):
     assert ap50(system, 1, range(3), cdrgp) == pytest.approx(1.0)
+
+
+TABLE = TablePlane(UP.copy(), 0.0)
+# A 50 × 25 × 25 block standing on a 75 × 50 × 25 one, flush with it on the −x and −y
+# sides: those side faces are single planes over both blocks, so no crease cuts the pair.
+SUPPORT = box_surface(0.0, 0.0, 0.075, 0.05, 0.025)
+ON_TOP = box_surface(-0.0125, -0.0125, 0.05, 0.025, 0.025) + [0.0, 0.0, 0.025]
+_covered = ((SUPPORT[:, 2] > 0.024) & (SUPPORT[:, 0] < 0.0125) & (SUPPORT[:, 1] < 0.0))
+STACK = with_depth_noise(np.vstack([SUPPORT[~_covered], ON_TOP]))
+STACK_TRUTH = np.r_[np.zeros(np.count_nonzero(~_covered), int), np.ones(len(ON_TOP), int)]
+
+
+def test_a_flush_stack_is_cut_at_the_support_face():
+    # Shape alone joins the pair through the flush side faces (the case this cue is for) ...
+    assert len(set(cdrgp_cluster(STACK, None, P))) == 1
+    # ... the support's top face around the upper block tells where it stands.
+    assert one_segment_per_object(cdrgp_cluster(STACK, None, P, table=TABLE), STACK_TRUTH)
+
+
+def cup(radius_m: float, height_m: float, floor_m: float) -> np.ndarray:
+    """The visible surface of an open cup: its wall (every 5 mm around and up) and its
+    floor (a disc sampled every 5 mm) at floor_m."""
+    turns = np.arange(0.0, 2 * np.pi, 0.005 / radius_m)
+    z = np.arange(0.0025, height_m, 0.005)
+    wall = np.array([(radius_m * np.cos(t), radius_m * np.sin(t), h) for t in turns for h in z])
+    g = np.arange(-radius_m, radius_m, 0.005) + 0.0025
+    floor = np.array([(a, b, floor_m) for a in g for b in g if a * a + b * b < (radius_m - 0.004) ** 2])
+    return np.vstack([wall, floor])
+
+
+def test_a_cup_floor_is_no_support():
+    p = with_depth_noise(cup(0.035, 0.09, 0.006))
+    n, curvature = estimate_normals(p, P.contact_normal_k)
+    assert split_stacked(p, n, curvature, TABLE.height_above(p), P) is None
+    # (LCCP parts the synthetic floor from the wall at their concave crease; in a camera
+    # view the wall hides most of it. The stack cue adds no cut.)
+    assert np.array_equal(cdrgp_cluster(p, None, P, table=TABLE), cdrgp_cluster(p, None, P))
