@@ -335,8 +335,7 @@ def cut_non_rectangular(p: np.ndarray, patch: np.ndarray, smooth: np.ndarray,
         flat = members[smooth[members]]
         if len(flat) < 2 * params.contact_min_part_points:
             continue
-        pts = p[flat] - p[flat].mean(axis=0)
-        if np.sqrt(max(np.linalg.eigvalsh(pts.T @ pts)[0], 0.0) / len(pts)) > params.contact_planar_rms_m:
+        if plane_rms(p[flat]) > params.contact_planar_rms_m:
             continue
         side = rectangle_cut(p[members], params)
         if side is None:
@@ -379,6 +378,23 @@ def _part_edges(pairs: np.ndarray, part: np.ndarray,
     contact = np.array([min(c, reverse[(int(b), int(a))]) for (a, b), c in
                         zip(edges, count[lower])], dtype=np.int64)
     return edges.reshape(-1, 2), contact
+
+
+def plane_rms(p: np.ndarray) -> float:
+    """RMS distance of the points (N, 3) to their least-squares plane."""
+    centred = p - p.mean(axis=0)
+    return float(np.sqrt(max(np.linalg.eigvalsh(centred.T @ centred)[0], 0.0) / len(p)))
+
+
+def _planar_parts(p: np.ndarray, part: np.ndarray, n_parts: int, rms_m: float) -> np.ndarray:
+    """Per part 0..n_parts−1: whether its points lie within rms_m (RMS) of their plane."""
+    counts = np.maximum(np.bincount(part, minlength=n_parts), 1).astype(float)
+    mean = np.stack([np.bincount(part, weights=p[:, i], minlength=n_parts) for i in range(3)],
+                    axis=1) / counts[:, None]
+    d = p - mean[part]
+    cov = np.stack([np.bincount(part, weights=d[:, a] * d[:, b], minlength=n_parts)
+                    for a in range(3) for b in range(3)], axis=1).reshape(-1, 3, 3)
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(cov / counts[:, None, None])[:, 0], 0.0)) <= rms_m
 
 
 def split_touching(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
@@ -428,8 +444,12 @@ def split_touching(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
     edges, contact = _part_edges(pairs, part, big)
     ok = _convex_edges(centroid, normal, edges[:, 0], edges[:, 1], params)
     # Parts meeting at a corner only (a taller block's side and the lower block's top
-    # beside it) share no edge to judge.
-    ok &= contact >= params.contact_min_edge_points
+    # beside it) share no edge to judge. Curved parts may meet along a thin line: the
+    # outer and inner wall of a bowl join only along its rim, a voxel or two wide.
+    planar = _planar_parts(p[smooth], part[smooth], n_parts, params.contact_planar_rms_m)
+    ok &= contact >= np.where(planar[edges[:, 0]] & planar[edges[:, 1]],
+                              params.contact_min_edge_points,
+                              params.contact_min_curved_edge_points)
     patch_of_part = np.empty(n_parts, dtype=np.int64)
     patch_of_part[part] = filled
     across = np.sort(patch_of_part[edges], axis=1)
@@ -488,9 +508,7 @@ def planar_share(p: np.ndarray, params: PerceptionParams) -> float:
         face = p[patch == k]
         if len(face) < params.contact_min_part_points:
             continue
-        centred = face - face.mean(axis=0)
-        rms = np.sqrt(max(np.linalg.eigvalsh(centred.T @ centred)[0], 0.0) / len(face))
-        if rms <= params.contact_planar_rms_m:
+        if plane_rms(face) <= params.contact_planar_rms_m:
             planar += len(face)
     return planar / max(len(p), 1)
 
@@ -530,9 +548,7 @@ def _is_horizontal_plane(p: np.ndarray, normals: np.ndarray, params: PerceptionP
     `contact_planar_rms_m` (RMS) of their plane."""
     if np.median(np.abs(normals @ UP)) < np.cos(np.deg2rad(params.contact_support_angle_deg)):
         return False
-    centred = p - p.mean(axis=0)
-    return bool(np.sqrt(max(np.linalg.eigvalsh(centred.T @ centred)[0], 0.0) / len(p))
-                <= params.contact_planar_rms_m)
+    return plane_rms(p) <= params.contact_planar_rms_m
 
 
 def _inside_hull(hull: ConvexHull, xy: np.ndarray) -> np.ndarray:

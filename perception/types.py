@@ -118,6 +118,7 @@ class PerceptionParams:
     contact_row_min_fill: float = 0.9
     contact_row_min_planar: float = 0.5  # ... and this share of its points on planar faces
     contact_min_edge_points: int = 3  # parts touching along fewer points meet at a corner
+    contact_min_curved_edge_points: int = 2  # ... where one is curved (a bowl's rim)
     # Shape prior (perception.contact.rectangle_cut) on planar patches (RMS distance to
     # their plane below contact_planar_rms_m): a patch filling at most
     # contact_rect_max_whole_fill of its minimum-area rectangle is cut where both sides

@@ -47,3 +47,47 @@ def test_cli_eval_segmentation_prints_the_figures():
         assert key in result
     assert result["n_scenes"] == 2 and result["n_objects"] >= 8
     assert result["AP50"] >= 80.0  # clean blocks apart: the shipped model finds them
+
+
+def best_iou_of(kind: str, scenario: int, seed: int, params_override: dict | None = None) -> float:
+    """Best IoU of the first `kind` object of a D455-twin scene with an instance of the
+    System II detector (the shipped policy, `cdrgp`)."""
+    from dataclasses import replace
+
+    from cell.config import load_system
+    from cell.wiring import capture_rig_of_system, pick_area_of
+    from perception.policy import PolicyDetector
+    from perception.types import PerceptionParams, PointCloud
+    from simulators.dataset import render_scene, world_of
+
+    config = REPO / "configs" / "system2.yaml"
+    cfg = load_system(config)
+    params = PerceptionParams(**cfg.system.perception.model_dump(exclude={"method", "checkpoint"}))
+    detector = PolicyDetector(PolicyNet.load(WEIGHTS), replace(params, **(params_override or {})),
+                              "cdrgp")
+    world = world_of(scenario, seed)
+    s = render_scene(world, capture_rig_of_system(config), seed)
+    obj = next(o.obj_id for o in world.objects if o.kind == kind)
+    truth = s["instance"] == obj
+    area = pick_area_of(cfg)
+    best = 0.0
+    for inst in detector.detect(PointCloud(s["xyz"].astype(float)), area.min_m, area.max_m):
+        mine = np.zeros(len(truth), dtype=bool)
+        mine[inst.point_idx] = True
+        best = max(best, np.count_nonzero(mine & truth) / np.count_nonzero(mine | truth))
+    return best
+
+
+def test_shipped_policy_keeps_a_bowl_whole():
+    # The network's mask leaves the bowl's near outer wall and far inner wall meeting only
+    # along its rim, two voxels: curved parts merge across such a thin edge.
+    assert best_iou_of("bowl", 5, 200005) > 0.5
+    assert best_iou_of("bowl", 5, 200005, {"contact_min_curved_edge_points": 3}) <= 0.5
+
+
+def test_shipped_policy_cuts_a_cylinder_off_the_arch_it_stands_on():
+    # The cylinder's side is flush with the arch's front face: only the arch's top beside
+    # it shows where one ends and the other begins.
+    assert best_iou_of("cylinder", 2, 200005) > 0.5
+    # Without the cue the pair is one instance: no match (a match needs IoU > 0.5).
+    assert best_iou_of("cylinder", 2, 200005, {"contact_support_min_outside": 1.01}) <= 0.5
