@@ -112,7 +112,7 @@ def test_bad_input_is_refused():
     with pytest.raises(InvalidInput, match="feats"):
         SparseTensor(coords, torch.zeros(9, 1))
     with pytest.raises(InvalidInput, match="unknown sparse backend"):
-        get_backend("spconv")
+        get_backend("nope")
     cache = CoordCache()
     SparseTensor(coords, torch.zeros(10, 1), cache=cache)
     with pytest.raises(InvalidInput, match="other sites"):

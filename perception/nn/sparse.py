@@ -274,9 +274,22 @@ BACKENDS: dict[str, type[SparseConvBackend]] = {"torch": TorchBackend}
 
 
 def get_backend(name: str) -> SparseConvBackend:
+    if name == "spconv" and name not in BACKENDS:
+        BACKENDS[name] = _import_spconv_backend()
     if name not in BACKENDS:
-        raise InvalidInput(f"unknown sparse backend {name!r}; available: {sorted(BACKENDS)}")
+        raise InvalidInput(f"unknown sparse backend {name!r}; available: "
+                           f"{sorted({*BACKENDS, 'spconv'})}")
     return BACKENDS[name]()
+
+
+def _import_spconv_backend() -> type[SparseConvBackend]:
+    """spconv is an optional extra, imported on first use: the pure backend needs none of it."""
+    try:
+        from perception.nn.spconv_backend import SpconvBackend
+    except ImportError as exc:
+        raise InvalidInput(f"sparse backend 'spconv' needs the spconv package ({exc}); install "
+                           f"the optional extra: pip install 'cdrgp[spconv]'") from None
+    return SpconvBackend
 
 
 class _SparseConv(nn.Module):
