@@ -317,8 +317,16 @@ def cmd_eval_segmentation(args) -> int:
     system = _system_for(args.camera)
     if system is None:
         return EXIT_CONFIG
-    result = eval_segmentation(system, args.method, _kind(args.scenario), args.scenes,
-                               TEST_SEED if args.seed is None else args.seed, args.checkpoint)
+    overrides = _overrides(args.set)
+    if overrides is None:
+        return EXIT_CONFIG
+    try:
+        result = eval_segmentation(system, args.method, _kind(args.scenario), args.scenes,
+                                   TEST_SEED if args.seed is None else args.seed, args.checkpoint,
+                                   overrides)
+    except ValueError as exc:
+        print(f"cell: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
     return EXIT_OK
 
@@ -332,8 +340,15 @@ def cmd_eval_table(args) -> int:
     from cell.bench import parse_range
 
     scenarios = ["boxes"] if args.scenarios == "boxes" else parse_range(args.scenarios)
-    rows = eval_table(args.camera, scenarios, args.method,
-                      args.scenes, TEST_SEED if args.seed is None else args.seed, args.checkpoint)
+    overrides = _overrides(args.set)
+    if overrides is None:
+        return EXIT_CONFIG
+    try:
+        rows = eval_table(args.camera, scenarios, args.method, args.scenes,
+                          TEST_SEED if args.seed is None else args.seed, args.checkpoint, overrides)
+    except ValueError as exc:
+        print(f"cell: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     print(json.dumps(rows, indent=None if args.json else 1))
     return EXIT_OK
 
@@ -355,6 +370,25 @@ def cmd_scenarios(args) -> int:
     for n, text in SCENARIOS.items():
         print(f"{n}: {text}")
     return EXIT_OK
+
+
+def _overrides(pairs: list[str]) -> dict[str, str] | None:
+    """`--set NAME=VALUE` pairs as a dict; None (after saying why) when one has no '='."""
+    out = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or not name:
+            print(f"cell: --set needs NAME=VALUE (a perception parameter), got {pair!r}",
+                  file=sys.stderr)
+            return None
+        out[name.strip()] = value.strip()
+    return out
+
+
+def _set_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a perception parameter for this evaluation (repeatable), "
+                        "e.g. contact_colour_tol=0")
 
 
 def _detector_args(p: argparse.ArgumentParser) -> None:
@@ -474,6 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--scenes", type=int, default=50)
     es.add_argument("--seed", type=int, help="first world seed (default 200000: never trained on)")
     es.add_argument("--json", action="store_true", help="one JSON object")
+    _set_arg(es)
     es.set_defaults(func=cmd_eval_segmentation)
     et = esub.add_parser("table", help="methods x cameras x scenarios on shared scenes (JSON rows)")
     et.add_argument("--method", nargs="+", choices=METHODS, default=list(METHODS))
@@ -483,6 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
     et.add_argument("--seed", type=int, help="first world seed (default 200000)")
     et.add_argument("--checkpoint", help="network weights (default: the systems')")
     et.add_argument("--json", action="store_true", help="one-line JSON")
+    _set_arg(et)
     et.set_defaults(func=cmd_eval_table)
 
     from cell.calibrate import add_calibrate_parser

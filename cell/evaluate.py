@@ -11,11 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.config import SystemConfig, load_system
+from pydantic import ValidationError
+
+from cell.config import PerceptionCfg, SystemConfig, load_system
 from cell.wiring import T_base_cam_of, build_detector, capture_rig_of_system, pick_area_of
 from perception.deproject import frame_to_cloud
 from perception.evaluation import evaluate, recognition_rate
-from perception.types import PointCloud
+from perception.types import PerceptionParams, PointCloud
 
 TEST_SEED = 200000
 CONFIGS_DIR = Path("configs")
@@ -45,11 +47,31 @@ def _scenes(cfg_path: Path, scenario, n_scenes: int, seed: int):
 
 
 def eval_segmentation(cfg_path: Path, method: str | None, scenario, n_scenes: int,
-                      seed: int = TEST_SEED, checkpoint: str | None = None) -> dict:
+                      seed: int = TEST_SEED, checkpoint: str | None = None,
+                      overrides: dict[str, str] | None = None) -> dict:
     """Class-agnostic AP / AP50 / AP25 (ScanNet protocol) and recognition rate of one
     detector (default: the system's) on `n_scenes` fresh scenes of `scenario`."""
     method = method or load_system(cfg_path).system.perception.method
-    return eval_table([str(cfg_path)], [scenario], [method], n_scenes, seed, checkpoint)[0]
+    return eval_table([str(cfg_path)], [scenario], [method], n_scenes, seed, checkpoint,
+                      overrides)[0]
+
+
+def perception_params(cfg: SystemConfig,
+                      overrides: dict[str, str] | None = None) -> PerceptionParams:
+    """The system's perception parameters with `overrides` (name → value as typed on the
+    command line) applied and validated as the `perception:` section is; ValueError
+    naming the bad key or value."""
+    section = cfg.system.perception.model_dump()
+    unknown = sorted(set(overrides or {}) - set(section) - {"method", "checkpoint"})
+    if unknown:
+        raise ValueError(f"unknown perception parameter(s) {unknown}; see perception/types.py")
+    try:
+        checked = PerceptionCfg(**{**section, **(overrides or {})})
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'perception'}: {e['msg']}"
+                             for e in exc.errors())
+        raise ValueError(f"bad perception override: {problems}") from None
+    return PerceptionParams(**checked.model_dump(exclude={"method", "checkpoint"}))
 
 
 def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: int = TEST_SEED,
@@ -88,21 +110,21 @@ def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: in
 
 
 def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes: int,
-               seed: int = TEST_SEED, checkpoint: str | None = None) -> list[dict]:
+               seed: int = TEST_SEED, checkpoint: str | None = None,
+               overrides: dict[str, str] | None = None) -> list[dict]:
     """Every method on the same rendered scenes: methods × cameras × scenarios, one row
-    each (fields as `eval_segmentation`). Each scene is rendered once for all methods."""
+    each (fields as `eval_segmentation`, plus `set`: the perception `overrides`, when
+    given). Each scene is rendered once for all methods."""
     from perception.nn import PolicyNet
     from perception.policy import PolicyDetector
     from perception.baseline import BaselineDetector
-    from perception.types import PerceptionParams
     from cell.wiring import checkpoint_path
 
     rows = []
     for camera in cameras:
         cfg_path = system_of_camera(camera)
         cfg = load_system(cfg_path)
-        p = cfg.system.perception
-        params = PerceptionParams(**p.model_dump(exclude={"method", "checkpoint"}))
+        params = perception_params(cfg, overrides)
         net = None
         if any(m != "baseline" for m in methods):
             net = PolicyNet.load(checkpoint_path(cfg, checkpoint))
@@ -114,23 +136,24 @@ def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes
             times = {m: [] for m in methods}
             n_objects = 0
             for scene in _scenes(cfg_path, scenario, n_scenes, seed):
-                cloud = PointCloud(scene["xyz"].astype(np.float64))
+                cloud = PointCloud(scene["xyz"].astype(np.float64), scene["rgb"])
                 gt = scene["instance"].astype(np.int64)
                 _, counts = np.unique(gt[gt >= 0], return_counts=True)
-                n_objects += int(np.count_nonzero(counts >= p.n_theta))
+                n_objects += int(np.count_nonzero(counts >= params.n_theta))
                 for m, det in detectors.items():
                     t0 = time.perf_counter()
                     instances = det.detect(cloud, area.min_m, area.max_m)
                     times[m].append((time.perf_counter() - t0) * 1e3)
                     results[m].append((gt, [i.point_idx for i in instances], [i.score for i in instances]))
             for m in methods:
-                ap = evaluate(results[m], min_points=p.n_theta)
+                ap = evaluate(results[m], min_points=params.n_theta)
                 rows.append({
                     "method": m, "camera": cfg.camera.model, "scenario": scenario, "seed": seed,
                     "n_scenes": n_scenes, "n_objects": n_objects,
                     "AP": round(100 * ap["AP"], 2), "AP50": round(100 * ap["AP50"], 2),
                     "AP25": round(100 * ap["AP25"], 2),
-                    "recognition_rate": round(100 * recognition_rate(results[m], p.c_theta, min_points=p.n_theta), 2),
+                    "recognition_rate": round(100 * recognition_rate(results[m], params.c_theta, min_points=params.n_theta), 2),
                     "ms_per_scene": round(float(np.mean(times[m])), 1),
+                    **({"set": dict(overrides)} if overrides else {}),
                 })
     return rows

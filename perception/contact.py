@@ -42,7 +42,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from perception.clustering import checked_offsets, pointgroup_cluster, proposals_of
-from perception.errors import checked_points
+from perception.errors import InvalidInput, checked_points
 from perception.types import PerceptionParams, TablePlane
 
 # Base +z stands for the table normal: the table is levelled within a few degrees
@@ -397,11 +397,34 @@ def _planar_parts(p: np.ndarray, part: np.ndarray, n_parts: int, rms_m: float) -
     return np.sqrt(np.maximum(np.linalg.eigvalsh(cov / counts[:, None, None])[:, 0], 0.0)) <= rms_m
 
 
+def chromaticity(rgb: np.ndarray) -> np.ndarray:
+    """(N, 3) colours → r, g, b shares of their sum: unchanged when a surface turns from
+    the light (Lambertian shading scales all three), so the faces of one object agree."""
+    rgb = np.asarray(rgb, dtype=float)
+    return rgb / np.maximum(rgb.sum(axis=1, keepdims=True), 1.0)
+
+
+def split_by_colour(p: np.ndarray, patch: np.ndarray, chroma: np.ndarray, radius_m: float,
+                    tol: float) -> np.ndarray:
+    """Patches (−1: in none) cut where the colour changes: neighbours within radius_m stay
+    linked when they are in one patch and their chromaticities differ by less than tol."""
+    pairs = cKDTree(p).query_pairs(radius_m, output_type="ndarray")
+    if len(pairs) == 0:
+        return patch
+    a, b = pairs[:, 0], pairs[:, 1]
+    keep = (patch[a] == patch[b]) & (patch[a] >= 0) \
+        & (np.linalg.norm(chroma[a] - chroma[b], axis=1) < tol)
+    comp = _pairs_graph(pairs, keep, len(p))
+    return np.where(patch >= 0, comp, -1)
+
+
 def split_touching(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
-                   offset_m: np.ndarray | None, params: PerceptionParams) -> np.ndarray:
+                   offset_m: np.ndarray | None, params: PerceptionParams,
+                   chroma: np.ndarray | None = None) -> np.ndarray:
     """Segments (labels 0..K−1, every point labelled) of ONE geometric cluster.
 
-    1. smooth patches by region growing; crease points (in no patch) join the patch of
+    1. smooth patches by region growing (with `chroma`, cut where the colour changes by
+       `contact_colour_tol`: touching objects of different colours); crease points (in no patch) join the patch of
        their nearest point, so that patches on either side of a crease are adjacent, but
        a patch's normal and centroid come from its smooth points only; normals are then
        turned outward face by face;
@@ -410,14 +433,16 @@ def split_touching(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
        mode of its predicted centres; the pieces split into spatially connected parts;
     4. adjacent parts (points within `contact_adjacency_m`) merge when they share an edge
        of at least `contact_min_edge_points` points, the edge passes the LCCP test, it is
-       no seam of step 2 and, with offsets, their mean predicted centres agree within
-       `contact_veto_m`;
+       no seam of step 2, with offsets their mean predicted centres agree within
+       `contact_veto_m` and with `chroma` their mean colours within `contact_colour_tol`;
     5. parts with fewer than `contact_min_part_points` smooth points take no part in the
        merge and join the segment of their nearest point afterwards (a crease strip or a
        noisy speck is no object)."""
     adj = params.contact_adjacency_m
     patch = region_growing(p, normals, curvature, adj, np.deg2rad(params.contact_angle_deg),
                            params.contact_max_curvature)
+    if chroma is not None:
+        patch = split_by_colour(p, patch, chroma, adj, params.contact_colour_tol)
     smooth = patch >= 0
     if not np.any(smooth):
         return np.zeros(len(p), dtype=np.int64)
@@ -457,6 +482,10 @@ def split_touching(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
     if centre is not None:
         ok &= np.linalg.norm(centre[edges[:, 0]] - centre[edges[:, 1]], axis=1) \
             <= params.contact_veto_m
+    if chroma is not None:
+        colour = _part_stats(p[smooth], normals[smooth], chroma[smooth], part[smooth], n_parts)[3]
+        ok &= np.linalg.norm(colour[edges[:, 0]] - colour[edges[:, 1]], axis=1) \
+            < params.contact_colour_tol
     segment = _pairs_graph(edges.reshape(-1, 2), ok, n_parts)
     labels = np.where(big[part], segment[part], -1)
     if not np.any(labels >= 0):
@@ -623,7 +652,8 @@ def split_stacks(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
 
 def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None, params: PerceptionParams,
                   seen_sizes_m: np.ndarray | None = None,
-                  table: TablePlane | None = None) -> np.ndarray:
+                  table: TablePlane | None = None,
+                  rgb: np.ndarray | None = None) -> np.ndarray:
     """Method `cdrgp`: PointGroup clusters (original coordinates), each split into its
     touching objects by `split_touching` — by surface shape always, by the network's
     offsets where `_gated_offset_split` accepts them — and its stacked objects by
@@ -632,7 +662,8 @@ def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None, params: Perception
     `offset_m` (N, 3) are the network's point → centre offsets, or None to split by
     surface shape alone; `seen_sizes_m` (S, 3) the dimensions of the training classes
     (without them offsets are never used); `table` the fitted table top (without it
-    stacks are not split: heights are measured from it)."""
+    stacks are not split: heights are measured from it); `rgb` (N, 3) the points'
+    colours, a cue where `contact_colour_tol` > 0."""
     p = checked_points(p, 3, "foreground points")
     if offset_m is not None:
         offset_m = checked_offsets(offset_m, p)
@@ -642,16 +673,22 @@ def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None, params: Perception
     if len(clustered) == 0:
         return labels
     normals, curvature = estimate_normals(p[clustered], params.contact_normal_k)
+    chroma = None
+    if rgb is not None and params.contact_colour_tol > 0:
+        chroma = chromaticity(checked_points(rgb, 3, "rgb"))
+        if len(chroma) != len(p):
+            raise InvalidInput(f"rgb has {len(chroma)} rows for {len(p)} points")
     out = np.full(len(p), -1, dtype=np.int64)
     position = np.empty(len(p), dtype=np.int64)
     position[clustered] = np.arange(len(clustered))
     n_used = 0
     for members in proposals_of(labels):
         local = position[members]
-        seg = split_touching(p[members], normals[local], curvature[local], None, params)
+        colour = None if chroma is None else chroma[members]
+        seg = split_touching(p[members], normals[local], curvature[local], None, params, colour)
         if offset_m is not None and len(seen):
             cut = split_touching(p[members], normals[local], curvature[local], offset_m[members],
-                                 params)
+                                 params, colour)
             seg = _gated_offset_split(p[members], seg, cut, seen, params)
         if table is not None:
             seg = split_stacks(p[members], normals[local], curvature[local],

@@ -25,8 +25,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from perception.baseline import (REFINE_SAMPLE, TablePlaneMemory, crop_cloud, fit_table_plane, refine_plane,
-                                 voxel_downsample)
+from perception.baseline import (REFINE_SAMPLE, TablePlaneMemory, crop_cloud, fit_table_plane,
+                                 group_means, refine_plane, voxel_downsample)
 from perception.clustering import (closed_set_pbnet, closed_set_pointgroup, pbnet_cluster,
                                    pointgroup_cluster, proposals_of)
 from perception.contact import cdrgp_cluster
@@ -110,6 +110,7 @@ class PolicyDetector(TablePlaneMemory):
         p_crop = p[idx_crop]
         lap("crop")
         voxels, voxel_of_point, _ = voxel_downsample(p_crop, self.params.voxel_size_m)
+        rgb = self._voxel_colours(cloud, len(p), idx_crop, voxel_of_point)
         lap("voxelise")
         pred = self.net.predict(voxels)
         sem_prob, offset_m = self._checked_prediction(pred, len(voxels))
@@ -118,7 +119,7 @@ class PolicyDetector(TablePlaneMemory):
         # The table first: a cloud with no background is refused before clustering it.
         self._plane = self._fit_table(p_crop, voxels, voxel_of_point, fg)
         lap("table")
-        proposals = self._proposals(voxels, sem_prob, offset_m, fg)
+        proposals = self._proposals(voxels, sem_prob, offset_m, fg, rgb)
         lap("clustering")
         instances = self._scored(pred, proposals, len(voxels), p, idx_crop, voxel_of_point)
         lap("scoring")
@@ -135,8 +136,19 @@ class PolicyDetector(TablePlaneMemory):
                                f"{offset_m.shape} for {n} points; expected (N, M) and (N, 3)")
         return sem_prob, checked_points(offset_m, 3, "offset_m")
 
+    def _voxel_colours(self, cloud: PointCloud, n_points: int, idx_crop: np.ndarray,
+                       voxel_of_point: np.ndarray) -> np.ndarray | None:
+        """Mean colour of each voxel, when the cloud has colours and the colour cue is on
+        (`contact_colour_tol` > 0, method `cdrgp`)."""
+        if cloud.rgb is None or self.method != "cdrgp" or self.params.contact_colour_tol <= 0:
+            return None
+        rgb = np.asarray(cloud.rgb, dtype=float)
+        if rgb.shape != (n_points, 3):
+            raise InvalidInput(f"cloud.rgb must be ({n_points}, 3) like its points, got {rgb.shape}")
+        return group_means(voxel_of_point, rgb[idx_crop])
+
     def _proposals(self, v: np.ndarray, sem_prob: np.ndarray, offset_m: np.ndarray,
-                   fg: np.ndarray) -> list[np.ndarray]:
+                   fg: np.ndarray, rgb: np.ndarray | None = None) -> list[np.ndarray]:
         """Proposals (voxel indices) of the configured method."""
         P = self.params
         if self.method == "closed_pointgroup":
@@ -156,7 +168,8 @@ class PolicyDetector(TablePlaneMemory):
             labels = pbnet_cluster(q, P.pbnet_radius_m, P.d_theta, P.pbnet_min_fraction,
                                    P.pbnet_vote_radius_m)
         else:
-            labels = cdrgp_cluster(q, offset_m[fg_idx], P, class_sizes_m(), self._plane)
+            labels = cdrgp_cluster(q, offset_m[fg_idx], P, class_sizes_m(), self._plane,
+                                   None if rgb is None else rgb[fg_idx])
         return [fg_idx[members] for members in proposals_of(labels)]
 
     def _fit_table(self, p_crop: np.ndarray, voxels: np.ndarray, voxel_of_point: np.ndarray,

@@ -135,6 +135,10 @@ class PerceptionParams:
     contact_support_clear_m: float = 0.0015
     contact_support_min_rise_m: float = 0.01
     contact_support_min_outside: float = 0.5
+    # Colour (chromaticity, r, g, b shares of their sum) as a cue between touching
+    # objects: patches are cut and parts kept apart where it changes by this; 0 = unused
+    # (objects printed in several colours would be cut along their print).
+    contact_colour_tol: float = 0.05
     contact_min_part_points: int = 15  # smaller parts join their neighbour after the merge
 
 

@@ -7,6 +7,7 @@ network."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -299,3 +300,31 @@ def test_a_cup_floor_is_no_support():
     # (LCCP parts the synthetic floor from the wall at their concave crease; in a camera
     # view the wall hides most of it. The stack cue adds no cut.)
     assert np.array_equal(cdrgp_cluster(p, None, P, table=TABLE), cdrgp_cluster(p, None, P))
+
+
+def coloured(p: np.ndarray, truth: np.ndarray, colours, seed: int = 2) -> np.ndarray:
+    """Each object's colour (uint8 RGB), Lambertian-shaded by its points' facing (tops
+    lit, sides at 40–70 %) and with ±2 levels of sensor noise."""
+    rng = np.random.default_rng(seed)
+    base = np.asarray(colours, dtype=float)[truth]
+    n, _ = estimate_normals(p, P.contact_normal_k)
+    shade = 0.4 + 0.6 * np.abs(n @ UP)
+    return np.clip(base * shade[:, None] + rng.normal(0.0, 2.0, p.shape), 0, 255).astype(np.uint8)
+
+
+def test_colour_tells_coplanar_blocks_apart_without_offsets():
+    red_blue = coloured(COPLANAR, COPLANAR_TRUTH, [(200, 40, 40), (40, 60, 200)])
+    assert one_segment_per_object(cdrgp_cluster(COPLANAR, None, P, rgb=red_blue), COPLANAR_TRUTH)
+    # The same colour twice is no cue; a shaded block is still one object.
+    grey = coloured(COPLANAR, COPLANAR_TRUTH, [(120, 120, 120), (120, 120, 120)])
+    assert len(set(cdrgp_cluster(COPLANAR, None, P, rgb=grey))) == 1
+    one = coloured(SINGLE, np.zeros(len(SINGLE), int), [(30, 160, 60)])
+    assert set(cdrgp_cluster(SINGLE, None, P, rgb=one)) == {0}
+    # Switched off, colour changes nothing.
+    off = replace(P, contact_colour_tol=0.0)
+    assert len(set(cdrgp_cluster(COPLANAR, None, off, rgb=red_blue))) == 1
+
+
+def test_bad_colours_raise():
+    with pytest.raises(InvalidInput, match="rgb"):
+        cdrgp_cluster(COPLANAR, None, P, rgb=np.zeros((3, 3)))

@@ -49,9 +49,10 @@ def test_cli_eval_segmentation_prints_the_figures():
     assert result["AP50"] >= 80.0  # clean blocks apart: the shipped model finds them
 
 
-def best_iou_of(kind: str, scenario: int, seed: int, params_override: dict | None = None) -> float:
-    """Best IoU of the first `kind` object of a D455-twin scene with an instance of the
-    System II detector (the shipped policy, `cdrgp`)."""
+def best_iou_of(kind: str, scenario: int, seed: int, params_override: dict | None = None,
+                which: int = 0) -> float:
+    """Best IoU of the `which`-th `kind` object of a D455-twin scene with an instance of
+    the System II detector (the shipped policy, `cdrgp`)."""
     from dataclasses import replace
 
     from cell.config import load_system
@@ -67,11 +68,12 @@ def best_iou_of(kind: str, scenario: int, seed: int, params_override: dict | Non
                               "cdrgp")
     world = world_of(scenario, seed)
     s = render_scene(world, capture_rig_of_system(config), seed)
-    obj = next(o.obj_id for o in world.objects if o.kind == kind)
+    obj = [o.obj_id for o in world.objects if o.kind == kind][which]
     truth = s["instance"] == obj
     area = pick_area_of(cfg)
     best = 0.0
-    for inst in detector.detect(PointCloud(s["xyz"].astype(float)), area.min_m, area.max_m):
+    for inst in detector.detect(PointCloud(s["xyz"].astype(float), s["rgb"]), area.min_m,
+                                area.max_m):
         mine = np.zeros(len(truth), dtype=bool)
         mine[inst.point_idx] = True
         best = max(best, np.count_nonzero(mine & truth) / np.count_nonzero(mine | truth))
@@ -88,6 +90,30 @@ def test_shipped_policy_keeps_a_bowl_whole():
 def test_shipped_policy_cuts_a_cylinder_off_the_arch_it_stands_on():
     # The cylinder's side is flush with the arch's front face: only the arch's top beside
     # it shows where one ends and the other begins.
-    assert best_iou_of("cylinder", 2, 200005) > 0.5
+    # (Colour off: the twin's hues would tell the two apart as well.)
+    shape_only = {"contact_colour_tol": 0.0}
+    assert best_iou_of("cylinder", 2, 200005, shape_only) > 0.5
     # Without the cue the pair is one instance: no match (a match needs IoU > 0.5).
-    assert best_iou_of("cylinder", 2, 200005, {"contact_support_min_outside": 1.01}) <= 0.5
+    assert best_iou_of("cylinder", 2, 200005, shape_only | {"contact_support_min_outside": 1.01}) <= 0.5
+
+
+def test_shipped_policy_tells_two_touching_cubes_apart_by_colour():
+    # Two 25 mm cubes side by side are a 50 × 25 × 25 block to geometry and to the
+    # network's offsets (one predicted centre); the twin paints them different hues.
+    assert best_iou_of("block_25x25x25", 6, 200000, which=2) > 0.5
+    assert best_iou_of("block_25x25x25", 6, 200000, {"contact_colour_tol": 0.0}, which=2) <= 0.5
+
+
+def test_cli_eval_overrides_a_perception_parameter_or_names_the_bad_one():
+    base = [sys.executable, "-m", "cell.cli", "eval", "segmentation", "--camera", "realsense_d455",
+            "--scenario", "6", "--scenes", "1", "--json"]
+    proc = subprocess.run(base + ["--set", "contact_colour_tol=0"], capture_output=True, text=True,
+                          cwd=REPO, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["set"] == {"contact_colour_tol": "0"}
+    for bad, message in (("nope=1", "unknown perception parameter"),
+                         ("contact_colour_tol=-1", "out of range"),
+                         ("contact_colour_tol", "NAME=VALUE")):
+        proc = subprocess.run(base + ["--set", bad], capture_output=True, text=True, cwd=REPO,
+                              timeout=300)
+        assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
