@@ -15,23 +15,30 @@ instance cues that are not distance:
   seam, and the two pieces never merge again;
 - support faces: an object standing on another's top face lies wholly above that
   horizontal face, which shows around it (`split_stacked`) — a height cut, the only cue
-  where the two objects' side faces are flush and join into one smooth patch;
+  where the two objects' side faces are flush and join into one smooth patch; and the
+  converse merges: a container's floor, which LCCP cuts from its wall, joins the wall
+  around it (`merge_floors`), and the two strips of a support that an object across its
+  middle leaves in view join again (`merge_occluded`);
+- colour, where the cloud has it (`contact_colour_tol` > 0): patches are cut and parts
+  kept apart where the chromaticity (shading-free) changes — touching objects of
+  different colours. It cannot tell apart objects of one colour, and would cut an object
+  printed in several colours along its print;
 - predicted centres, only where they can be right: the network's offsets o_i (point →
   instance centre) group points by the mean-shift mode of their (neighbour-averaged)
   predicted centre p + o, and adjacent parts whose predicted centres disagree by more
-  than `contact_veto_m` never merge. This is the only cue that separates touching blocks
-  whose union is itself one flat rectangle. But offsets are a closed-set cue — trained on
-  the seen blocks, they point at several block-sized "centres" on a mug, a bottle or a
-  snack box — so a shape segment is cut by them only when its top view can be a row of
-  seen blocks in a row (`is_block_row`: sides within `contact_footprint_tol_m` of lengths
-  the training classes' dimensions make). Offsets that do not gather points at all (`offset_gain`, a
+  than `contact_veto_m` never merge. Offsets are a closed-set cue — trained on the seen
+  blocks, they point at several block-sized "centres" on a mug, a bottle or a snack box
+  — so a shape segment is cut by them only when its top view can be seen blocks in a row
+  (`is_block_row`: sides within `contact_footprint_tol_m` of lengths the training
+  classes' dimensions make). Offsets that do not gather points at all (`offset_gain`, a
   network on a camera it does not know) are ignored too.
 
 Measured with the shipped network (`cell eval table`, README): unseen everyday objects stay
 whole (scenario 3 AP50 at PointGroup's level, where ungated offsets cut them to pieces),
-touching blocks split where shape or a block-row outline shows them. Known limit: groups of
-blocks in an L or in two rows whose outline is no block row stay merged when shape alone
-cannot cut them.
+touching and stacked objects split where shape, a support face or colour shows them. Known
+limits without colour: two touching blocks whose union is itself a block (two 25 mm cubes
+= one 50 × 25 × 25 block; the network, too, predicts one centre for them), groups in an L
+or two rows, and stacks whose support's top is hidden under the object on it.
 """
 
 from __future__ import annotations
@@ -650,6 +657,84 @@ def split_stacks(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
     return np.unique(out, return_inverse=True)[1]
 
 
+def merge_floors(p: np.ndarray, normals: np.ndarray, height_m: np.ndarray,
+                 segments: np.ndarray, params: PerceptionParams) -> np.ndarray:
+    """Segments (labels 0..K−1) with the floor of a container joined to its walls.
+
+    LCCP cuts a cup's or a box's inner floor from its wall at their concave crease, and
+    a camera looking down sees the floor as an object of its own. A floor is a
+    horizontal planar segment (`_is_horizontal_plane`) lying inside the top view of
+    another segment (`contact_floor_inside` of its points in that segment's convex hull)
+    whose wall reaches down near it (within `contact_support_min_rise_m`: the camera may
+    not see the wall's foot) and rises that much above it. An object stacked on another
+    lies above it, and an object under another below its bottom, so neither passes."""
+    labels = list(np.unique(segments))
+    members = {k: np.flatnonzero(segments == k) for k in labels}
+    hulls = {}
+    for k, m in members.items():
+        try:
+            hulls[k] = ConvexHull(p[m, :2])
+        except QhullError:  # a line in top view encloses nothing
+            pass
+    out = segments.copy()
+    for f in labels:
+        floor = members[f]
+        if (len(floor) < params.contact_min_part_points
+                or not _is_horizontal_plane(p[floor], normals[floor], params)):
+            continue
+        level = float(np.median(height_m[floor]))
+        for w, hull in hulls.items():
+            wall = height_m[members[w]]
+            if (w != f and np.percentile(wall, 5) <= level + params.contact_support_min_rise_m
+                    and wall.max() >= height_m[floor].max() + params.contact_support_min_rise_m
+                    and np.mean(_inside_hull(hull, p[floor, :2])) >= params.contact_floor_inside):
+                out[floor] = w
+                break
+    return np.unique(out, return_inverse=True)[1]
+
+
+def merge_occluded(p: np.ndarray, height_m: np.ndarray, segments: np.ndarray,
+                   params: PerceptionParams, chroma: np.ndarray | None = None) -> np.ndarray:
+    """Segments (labels 0..K−1) with the pieces of one support joined again where the
+    object standing on it hides its middle.
+
+    An object across the middle of another's top face leaves two strips of that face in
+    view, each with its side faces, and nothing joins them. Two segments are one support
+    when their tops lie at one height (within `contact_step_m`), what lies between them
+    (the midpoint of their centroids in top view) is covered by the top view of a third
+    segment standing higher than both by `contact_support_min_rise_m`, and, with colour,
+    their mean chromaticities agree within `contact_colour_tol`. (An object bridging two
+    supports of one height would join them: no scenario has one.)"""
+    labels = np.unique(segments)
+    if len(labels) < 3:
+        return segments
+    members = [np.flatnonzero(segments == k) for k in labels]
+    top = np.array([np.percentile(height_m[m], 95) for m in members])
+    centre = np.array([p[m, :2].mean(axis=0) for m in members])
+    colour = None if chroma is None else np.array([chroma[m].mean(axis=0) for m in members])
+    hulls = {}
+    for k, m in enumerate(members):
+        try:
+            hulls[k] = ConvexHull(p[m, :2])
+        except QhullError:
+            pass
+    join = []
+    for a in range(len(labels)):
+        for b in range(a + 1, len(labels)):
+            if abs(top[a] - top[b]) >= params.contact_step_m:
+                continue
+            if colour is not None and np.linalg.norm(colour[a] - colour[b]) >= params.contact_colour_tol:
+                continue
+            middle = (centre[a] + centre[b])[None] / 2
+            if any(t not in (a, b) and top[t] >= max(top[a], top[b]) + params.contact_support_min_rise_m
+                   and _inside_hull(hull, middle)[0] for t, hull in hulls.items()):
+                join.append((a, b))
+    if not join:
+        return segments
+    merged = _pairs_graph(np.array(join), np.ones(len(join), dtype=bool), len(labels))
+    return np.unique(merged[np.searchsorted(labels, segments)], return_inverse=True)[1]
+
+
 def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None, params: PerceptionParams,
                   seen_sizes_m: np.ndarray | None = None,
                   table: TablePlane | None = None,
@@ -691,8 +776,15 @@ def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None, params: Perception
                                  params, colour)
             seg = _gated_offset_split(p[members], seg, cut, seen, params)
         if table is not None:
-            seg = split_stacks(p[members], normals[local], curvature[local],
-                               table.height_above(p[members]), seg, params)
+            height = table.height_above(p[members])
+            seg = split_stacks(p[members], normals[local], curvature[local], height, seg, params)
+            seg = merge_floors(p[members], normals[local], height, seg, params)
         out[members] = seg + n_used
         n_used += int(seg.max()) + 1
+    if table is not None:
+        # A support's pieces may be separate clusters: the foreground mask often drops the
+        # points where the object on it touches it.
+        out[clustered] = merge_occluded(p[clustered], table.height_above(p[clustered]),
+                                        out[clustered], params,
+                                        None if chroma is None else chroma[clustered])
     return out

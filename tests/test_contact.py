@@ -17,7 +17,7 @@ import pytest
 from perception.clustering import pbnet_cluster, proposals_of
 from perception.contact import (UP, cdrgp_cluster, estimate_normals, is_block_row,
                                 mean_shift_modes, offset_gain, orient_normals, rectangle_cut,
-                                region_growing, split_stacked)
+                                merge_occluded, region_growing, split_stacked)
 from perception.dataset import class_sizes_m
 from perception.errors import InvalidInput
 from perception.evaluation.ap import evaluate
@@ -283,10 +283,10 @@ def test_a_flush_stack_is_cut_at_the_support_face():
 
 
 def cup(radius_m: float, height_m: float, floor_m: float) -> np.ndarray:
-    """The visible surface of an open cup: its wall (every 5 mm around and up) and its
-    floor (a disc sampled every 5 mm) at floor_m."""
+    """The surface of an open cup a camera above it sees: its wall (every 5 mm around and
+    up, from the floor) and its floor (a disc sampled every 5 mm) at floor_m."""
     turns = np.arange(0.0, 2 * np.pi, 0.005 / radius_m)
-    z = np.arange(0.0025, height_m, 0.005)
+    z = np.arange(floor_m + 0.0025, height_m, 0.005)
     wall = np.array([(radius_m * np.cos(t), radius_m * np.sin(t), h) for t in turns for h in z])
     g = np.arange(-radius_m, radius_m, 0.005) + 0.0025
     floor = np.array([(a, b, floor_m) for a in g for b in g if a * a + b * b < (radius_m - 0.004) ** 2])
@@ -297,9 +297,30 @@ def test_a_cup_floor_is_no_support():
     p = with_depth_noise(cup(0.035, 0.09, 0.006))
     n, curvature = estimate_normals(p, P.contact_normal_k)
     assert split_stacked(p, n, curvature, TABLE.height_above(p), P) is None
-    # (LCCP parts the synthetic floor from the wall at their concave crease; in a camera
-    # view the wall hides most of it. The stack cue adds no cut.)
-    assert np.array_equal(cdrgp_cluster(p, None, P, table=TABLE), cdrgp_cluster(p, None, P))
+    # LCCP parts the floor from the wall at their concave crease; with the table known,
+    # the floor (inside the wall's top view) joins it again.
+    assert len(set(cdrgp_cluster(p, None, P))) == 2
+    assert set(cdrgp_cluster(p, None, P, table=TABLE)) == {0}
+
+
+def test_a_support_parted_by_what_stands_across_it_is_joined():
+    # Two 25 mm-wide strips of a 25 mm-tall box, 40 mm apart, and a 40 mm-tall block
+    # standing across the gap between them: what the camera sees of a box with a block
+    # on its middle when the mask drops the points where they touch.
+    left = box_surface(-0.0325, 0.0, 0.025, 0.05, 0.025)
+    right = box_surface(0.0325, 0.0, 0.025, 0.05, 0.025)
+    above = box_surface(0.0, 0.0, 0.03, 0.05, 0.04) + [0.0, 0.0, 0.027]
+    p = np.vstack([left, right, above])
+    segments = np.r_[np.zeros(len(left), int), np.ones(len(right), int),
+                     np.full(len(above), 2)]
+    h = TABLE.height_above(p)
+    joined = merge_occluded(p, h, segments, P)
+    assert joined[0] == joined[len(left)] != joined[-1]
+    # Nothing above the gap, or strips of different colours: two objects.
+    two = segments[:len(left) + len(right)]
+    assert len(set(merge_occluded(p[:len(two)], h[:len(two)], two, P))) == 2
+    chroma = np.where((segments == 0)[:, None], [0.5, 0.3, 0.2], [0.2, 0.3, 0.5])
+    assert len(set(merge_occluded(p, h, segments, P, chroma))) == 3
 
 
 def coloured(p: np.ndarray, truth: np.ndarray, colours, seed: int = 2) -> np.ndarray:

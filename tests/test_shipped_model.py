@@ -50,9 +50,9 @@ def test_cli_eval_segmentation_prints_the_figures():
 
 
 def best_iou_of(kind: str, scenario: int, seed: int, params_override: dict | None = None,
-                which: int = 0) -> float:
-    """Best IoU of the `which`-th `kind` object of a D455-twin scene with an instance of
-    the System II detector (the shipped policy, `cdrgp`)."""
+                which: int = 0, system: int = 2) -> float:
+    """Best IoU of the `which`-th `kind` object of a camera-twin scene of System N
+    (default II, the D455) with an instance of its detector (the shipped policy, `cdrgp`)."""
     from dataclasses import replace
 
     from cell.config import load_system
@@ -61,7 +61,7 @@ def best_iou_of(kind: str, scenario: int, seed: int, params_override: dict | Non
     from perception.types import PerceptionParams, PointCloud
     from simulators.dataset import render_scene, world_of
 
-    config = REPO / "configs" / "system2.yaml"
+    config = REPO / "configs" / f"system{system}.yaml"
     cfg = load_system(config)
     params = PerceptionParams(**cfg.system.perception.model_dump(exclude={"method", "checkpoint"}))
     detector = PolicyDetector(PolicyNet.load(WEIGHTS), replace(params, **(params_override or {})),
@@ -117,3 +117,13 @@ def test_cli_eval_overrides_a_perception_parameter_or_names_the_bad_one():
         proc = subprocess.run(base + ["--set", bad], capture_output=True, text=True, cwd=REPO,
                               timeout=300)
         assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_shipped_policy_joins_a_mug_floor_and_a_box_parted_by_what_stands_on_it():
+    # AiNSTEC twin, looking down into a mug standing on a soap bar: LCCP parts the inner
+    # floor from the wall; the floor lies inside the wall's top view.
+    # (The wall alone still matches the mug at IoU 0.70; the floor was a false positive.)
+    assert best_iou_of("mug", 5, 200002, which=1, system=1) > 0.9
+    assert best_iou_of("mug", 5, 200002, {"contact_floor_inside": 1.01}, which=1, system=1) < 0.8
+    # A soap bar across a snack box leaves two strips of the box in view.
+    assert best_iou_of("snack_box", 5, 200000, system=1) > 0.5
