@@ -702,14 +702,17 @@ def merge_occluded(p: np.ndarray, height_m: np.ndarray, segments: np.ndarray,
     view, each with its side faces, and nothing joins them. Two segments are one support
     when their tops lie at one height (within `contact_step_m`), what lies between them
     (the midpoint of their centroids in top view) is covered by the top view of a third
-    segment standing higher than both by `contact_support_min_rise_m`, and, with colour,
-    their mean chromaticities agree within `contact_colour_tol`. (An object bridging two
-    supports of one height would join them: no scenario has one.)"""
+    segment that stands on that height (its foot no lower than their tops, by
+    `contact_step_m`) and rises `contact_support_min_rise_m` above it, and, with colour,
+    their mean chromaticities agree within `contact_colour_tol`. A tall object standing
+    on the table between two low ones has its foot below their tops. (An object bridging
+    two supports of one height would join them: no scenario has one.)"""
     labels = np.unique(segments)
     if len(labels) < 3:
         return segments
     members = [np.flatnonzero(segments == k) for k in labels]
     top = np.array([np.percentile(height_m[m], 95) for m in members])
+    foot = np.array([np.percentile(height_m[m], 5) for m in members])
     centre = np.array([p[m, :2].mean(axis=0) for m in members])
     colour = None if chroma is None else np.array([chroma[m].mean(axis=0) for m in members])
     hulls = {}
@@ -718,16 +721,23 @@ def merge_occluded(p: np.ndarray, height_m: np.ndarray, segments: np.ndarray,
             hulls[k] = ConvexHull(p[m, :2])
         except QhullError:
             pass
+
+    def stands_between(t: int, a: int, b: int) -> bool:
+        level = max(top[a], top[b])
+        return (t in hulls and t not in (a, b)
+                and foot[t] >= level - params.contact_step_m
+                and top[t] >= level + params.contact_support_min_rise_m
+                and _inside_hull(hulls[t], (centre[a] + centre[b])[None] / 2)[0])
+
     join = []
     for a in range(len(labels)):
         for b in range(a + 1, len(labels)):
             if abs(top[a] - top[b]) >= params.contact_step_m:
                 continue
-            if colour is not None and np.linalg.norm(colour[a] - colour[b]) >= params.contact_colour_tol:
+            if (colour is not None
+                    and np.linalg.norm(colour[a] - colour[b]) >= params.contact_colour_tol):
                 continue
-            middle = (centre[a] + centre[b])[None] / 2
-            if any(t not in (a, b) and top[t] >= max(top[a], top[b]) + params.contact_support_min_rise_m
-                   and _inside_hull(hull, middle)[0] for t, hull in hulls.items()):
+            if any(stands_between(t, a, b) for t in range(len(labels))):
                 join.append((a, b))
     if not join:
         return segments

@@ -321,6 +321,9 @@ def test_a_support_parted_by_what_stands_across_it_is_joined():
     assert len(set(merge_occluded(p[:len(two)], h[:len(two)], two, P))) == 2
     chroma = np.where((segments == 0)[:, None], [0.5, 0.3, 0.2], [0.2, 0.3, 0.5])
     assert len(set(merge_occluded(p, h, segments, P, chroma))) == 3
+    # A taller block standing on the table between two low ones is no object on them.
+    beside = np.vstack([left, right, box_surface(0.0, 0.0, 0.03, 0.05, 0.07)])
+    assert len(set(merge_occluded(beside, TABLE.height_above(beside), segments, P))) == 3
 
 
 def coloured(p: np.ndarray, truth: np.ndarray, colours, seed: int = 2) -> np.ndarray:
