@@ -703,7 +703,9 @@ def merge_occluded(p: np.ndarray, height_m: np.ndarray, segments: np.ndarray,
     when their tops lie at one height (within `contact_step_m`), what lies between them
     (the midpoint of their centroids in top view) is covered by the top view of a third
     segment that stands on that height (its foot no lower than their tops, by
-    `contact_step_m`) and rises `contact_support_min_rise_m` above it, and, with colour,
+    `contact_step_m`), rises `contact_support_min_rise_m` above it and comes within
+    `contact_occluder_reach_m` of both (the mask often drops the points where they
+    touch; seen blocks stand farther apart than that), and, with colour,
     their mean chromaticities agree within `contact_colour_tol`. A tall object standing
     on the table between two low ones has its foot below their tops. (An object bridging
     two supports of one height would join them: no scenario has one.)"""
@@ -713,6 +715,7 @@ def merge_occluded(p: np.ndarray, height_m: np.ndarray, segments: np.ndarray,
     members = [np.flatnonzero(segments == k) for k in labels]
     top = np.array([np.percentile(height_m[m], 95) for m in members])
     foot = np.array([np.percentile(height_m[m], 5) for m in members])
+    trees = [cKDTree(p[m]) for m in members]
     centre = np.array([p[m, :2].mean(axis=0) for m in members])
     colour = None if chroma is None else np.array([chroma[m].mean(axis=0) for m in members])
     hulls = {}
@@ -727,7 +730,9 @@ def merge_occluded(p: np.ndarray, height_m: np.ndarray, segments: np.ndarray,
         return (t in hulls and t not in (a, b)
                 and foot[t] >= level - params.contact_step_m
                 and top[t] >= level + params.contact_support_min_rise_m
-                and _inside_hull(hulls[t], (centre[a] + centre[b])[None] / 2)[0])
+                and _inside_hull(hulls[t], (centre[a] + centre[b])[None] / 2)[0]
+                and all(trees[t].query(p[members[k]], k=1)[0].min()
+                        <= params.contact_occluder_reach_m for k in (a, b)))
 
     join = []
     for a in range(len(labels)):

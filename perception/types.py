@@ -135,6 +135,7 @@ class PerceptionParams:
     contact_support_clear_m: float = 0.0015
     contact_support_min_rise_m: float = 0.01
     contact_support_min_outside: float = 0.5
+    contact_occluder_reach_m: float = 0.035  # an object across a support comes this near its strips
     contact_floor_inside: float = 0.9  # a container's floor lies this much inside its wall's top view
     # Colour (chromaticity, r, g, b shares of their sum) as a cue between touching
     # objects: patches are cut and parts kept apart where it changes by this; 0 = unused
