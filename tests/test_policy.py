@@ -178,6 +178,9 @@ def test_bad_inputs_raise_specific_errors():
         det.detect(cloud, np.array([5.0, 5.0, 5.0]), np.array([6.0, 6.0, 6.0]))
     with pytest.raises(InvalidInput):
         det.detect(PointCloud(np.full((4, 3), np.nan)), rig.pick_min_m, rig.pick_max_m)
+    with pytest.raises(InvalidInput, match="cloud.rgb"):
+        PolicyDetector(GroundTruthNet(scene), PARAMS, "cdrgp").detect(
+            PointCloud(cloud.p_base, np.zeros((3, 3), np.uint8)), rig.pick_min_m, rig.pick_max_m)
     everything = PolicyDetector(GroundTruthNet(scene, all_foreground=True), PARAMS)
     with pytest.raises(PlaneNotFound, match="foreground"):
         everything.detect(cloud, rig.pick_min_m, rig.pick_max_m)
