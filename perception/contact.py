@@ -431,10 +431,10 @@ def split_touching(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
     """Segments (labels 0..K−1, every point labelled) of ONE geometric cluster.
 
     1. smooth patches by region growing (with `chroma`, cut where the colour changes by
-       `contact_colour_tol`: touching objects of different colours); crease points (in no patch) join the patch of
-       their nearest point, so that patches on either side of a crease are adjacent, but
-       a patch's normal and centroid come from its smooth points only; normals are then
-       turned outward face by face;
+       `contact_colour_tol`: touching objects of different colours); crease points (in
+       no patch) join the patch of their nearest point, so that patches on either side
+       of a crease are adjacent, but a patch's normal and centroid come from its smooth
+       points only; normals are then turned outward face by face;
     2. planar patches that are two rectangles are cut at the seam (`cut_non_rectangular`);
     3. with offsets that pass `offset_gain`, each patch is cut further by the mean-shift
        mode of its predicted centres; the pieces split into spatially connected parts;
@@ -592,6 +592,18 @@ def _inside_hull(hull: ConvexHull, xy: np.ndarray) -> np.ndarray:
     return np.all(xy @ hull.equations[:, :2].T + hull.equations[:, 2] <= 1e-9, axis=1)
 
 
+def _top_view_hulls(p: np.ndarray, members) -> dict:
+    """Key → 2-D convex hull of the top view of the points p[members[key]]; a member set
+    that is a line in top view encloses nothing and has none."""
+    hulls = {}
+    for k, m in members.items():
+        try:
+            hulls[k] = ConvexHull(p[m, :2])
+        except QhullError:
+            pass
+    return hulls
+
+
 def split_stacked(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
                   height_m: np.ndarray, params: PerceptionParams) -> np.ndarray | None:
     """Where ONE segment is an object standing on another's top face, True for the
@@ -599,8 +611,9 @@ def split_stacked(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
 
     A stacked object rests on its support's top face: a horizontal planar patch at height
     h (`_is_horizontal_plane`), with the object wholly above it — points higher than
-    h + `contact_support_clear_m` (or three times the face's height noise), rising `contact_support_min_rise_m` or more — while
-    most of the visible face (`contact_support_min_outside`) lies outside the top view of
+    h + `contact_support_clear_m` (or three times the face's height noise), rising
+    `contact_support_min_rise_m` or more — while most of the visible face
+    (`contact_support_min_outside`) lies outside the top view of
     what is above it: the support's top around the object. That last test tells a
     support from the floor of a cup or bowl, which lies inside the walls above it. The
     cut is a height cut, so the flush side faces that join a stacked pair into one smooth
@@ -670,12 +683,7 @@ def merge_floors(p: np.ndarray, normals: np.ndarray, height_m: np.ndarray,
     lies above it, and an object under another below its bottom, so neither passes."""
     labels = list(np.unique(segments))
     members = {k: np.flatnonzero(segments == k) for k in labels}
-    hulls = {}
-    for k, m in members.items():
-        try:
-            hulls[k] = ConvexHull(p[m, :2])
-        except QhullError:  # a line in top view encloses nothing
-            pass
+    hulls = _top_view_hulls(p, members)
     out = segments.copy()
     for f in labels:
         floor = members[f]
@@ -718,12 +726,7 @@ def merge_occluded(p: np.ndarray, height_m: np.ndarray, segments: np.ndarray,
     trees = [cKDTree(p[m]) for m in members]
     centre = np.array([p[m, :2].mean(axis=0) for m in members])
     colour = None if chroma is None else np.array([chroma[m].mean(axis=0) for m in members])
-    hulls = {}
-    for k, m in enumerate(members):
-        try:
-            hulls[k] = ConvexHull(p[m, :2])
-        except QhullError:
-            pass
+    hulls = _top_view_hulls(p, dict(enumerate(members)))
 
     def stands_between(t: int, a: int, b: int) -> bool:
         level = max(top[a], top[b])

@@ -144,7 +144,8 @@ class PolicyDetector(TablePlaneMemory):
             return None
         rgb = np.asarray(cloud.rgb, dtype=float)
         if rgb.shape != (n_points, 3):
-            raise InvalidInput(f"cloud.rgb must be ({n_points}, 3) like its points, got {rgb.shape}")
+            raise InvalidInput(f"cloud.rgb must be ({n_points}, 3) like its points, "
+                               f"got {rgb.shape}")
         return group_means(voxel_of_point, rgb[idx_crop])
 
     def _proposals(self, v: np.ndarray, sem_prob: np.ndarray, offset_m: np.ndarray,

@@ -129,14 +129,15 @@ class PerceptionParams:
     contact_rect_max_whole_fill: float = 0.85
     # Stacks (perception.contact.split_stacked): a support's top face has its normals
     # within contact_support_angle_deg of up; the object on it is what lies higher than
-    # contact_support_clear_m (or 3 σ of the face's heights) above the face and rises contact_support_min_rise_m over
-    # it, and contact_support_min_outside of the face lies outside its top view.
+    # contact_support_clear_m (or 3 σ of the face's heights) above the face and rises
+    # contact_support_min_rise_m over it, and contact_support_min_outside of the face
+    # lies outside its top view.
     contact_support_angle_deg: float = 20.0
     contact_support_clear_m: float = 0.0015
     contact_support_min_rise_m: float = 0.01
     contact_support_min_outside: float = 0.5
     contact_occluder_reach_m: float = 0.035  # an object across a support comes this near its strips
-    contact_floor_inside: float = 0.9  # a container's floor lies this much inside its wall's top view
+    contact_floor_inside: float = 0.9  # share of a container's floor inside its wall's top view
     # Colour (chromaticity, r, g, b shares of their sum) as a cue between touching
     # objects: patches are cut and parts kept apart where it changes by this; 0 = unused
     # (objects printed in several colours would be cut along their print).

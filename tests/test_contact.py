@@ -289,7 +289,8 @@ def cup(radius_m: float, height_m: float, floor_m: float) -> np.ndarray:
     z = np.arange(floor_m + 0.0025, height_m, 0.005)
     wall = np.array([(radius_m * np.cos(t), radius_m * np.sin(t), h) for t in turns for h in z])
     g = np.arange(-radius_m, radius_m, 0.005) + 0.0025
-    floor = np.array([(a, b, floor_m) for a in g for b in g if a * a + b * b < (radius_m - 0.004) ** 2])
+    inner = (radius_m - 0.004) ** 2
+    floor = np.array([(a, b, floor_m) for a in g for b in g if a * a + b * b < inner])
     return np.vstack([wall, floor])
 
 

@@ -94,7 +94,8 @@ def test_shipped_policy_cuts_a_cylinder_off_the_arch_it_stands_on():
     shape_only = {"contact_colour_tol": 0.0}
     assert best_iou_of("cylinder", 2, 200005, shape_only) > 0.5
     # Without the cue the pair is one instance: no match (a match needs IoU > 0.5).
-    assert best_iou_of("cylinder", 2, 200005, shape_only | {"contact_support_min_outside": 1.01}) <= 0.5
+    no_support = shape_only | {"contact_support_min_outside": 1.01}
+    assert best_iou_of("cylinder", 2, 200005, no_support) <= 0.5
 
 
 def test_shipped_policy_tells_two_touching_cubes_apart_by_colour():

@@ -23,6 +23,7 @@ from __future__ import annotations
 import itertools
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -273,15 +274,6 @@ class TorchBackend(SparseConvBackend):
 BACKENDS: dict[str, type[SparseConvBackend]] = {"torch": TorchBackend}
 
 
-def get_backend(name: str) -> SparseConvBackend:
-    if name == "spconv" and name not in BACKENDS:
-        BACKENDS[name] = _import_spconv_backend()
-    if name not in BACKENDS:
-        raise InvalidInput(f"unknown sparse backend {name!r}; available: "
-                           f"{sorted({*BACKENDS, 'spconv'})}")
-    return BACKENDS[name]()
-
-
 def _import_spconv_backend() -> type[SparseConvBackend]:
     """spconv is an optional extra, imported on first use: the pure backend needs none of it."""
     try:
@@ -290,6 +282,20 @@ def _import_spconv_backend() -> type[SparseConvBackend]:
         raise InvalidInput(f"sparse backend 'spconv' needs the spconv package ({exc}); install "
                            f"the optional extra: pip install 'cdrgp[spconv]'") from None
     return SpconvBackend
+
+
+# Backends of optional extras: name → loader, run once on first use.
+OPTIONAL_BACKENDS: dict[str, Callable[[], type[SparseConvBackend]]] = {
+    "spconv": _import_spconv_backend}
+
+
+def get_backend(name: str) -> SparseConvBackend:
+    if name not in BACKENDS and name in OPTIONAL_BACKENDS:
+        BACKENDS[name] = OPTIONAL_BACKENDS[name]()
+    if name not in BACKENDS:
+        raise InvalidInput(f"unknown sparse backend {name!r}; available: "
+                           f"{sorted({*BACKENDS, *OPTIONAL_BACKENDS})}")
+    return BACKENDS[name]()
 
 
 class _SparseConv(nn.Module):
