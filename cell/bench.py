@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from cell.config import load_system
+from cell.config import load_system, with_cell
 from cell.control import ControlClient, Endpoint
 from cell.runner import RunOptions, run_cell
 from cell.wiring import build_devices
@@ -38,14 +38,14 @@ def parse_range(text: str) -> list[int]:
 
 
 def bench_sim(configs: list[str], scenarios: list[int], seeds: list[int], speed_factor: float,
-              physics: str | None = None) -> dict:
+              physics: str | None = None, overlap: bool = True) -> dict:
     """`physics` (geometric / mujoco, default each file's sim.physics): with mujoco each run
     also reports the physics engine's counters (steps, wall time per attempt, outcomes)
-    and how many objects really landed in the bin."""
+    and how many objects really landed in the bin. `overlap` False: capture at home only."""
     logging.getLogger("cell").setLevel(logging.ERROR)
     runs = []
     for config in configs:
-        cfg = load_system(config)
+        cfg = with_cell(load_system(config), overlap_capture=overlap)
         for scenario in scenarios:
             for seed in seeds:
                 devices = build_devices(cfg, sim=True, scenario=scenario, seed=seed,
@@ -89,7 +89,7 @@ def bench_sim(configs: list[str], scenarios: list[int], seeds: list[int], speed_
 
 def main_bench(args) -> int:
     result = bench_sim(args.config, parse_range(args.scenarios), parse_range(args.seeds), args.speed,
-                       physics=getattr(args, "physics", None))
+                       physics=getattr(args, "physics", None), overlap=not args.no_overlap)
     text = json.dumps(result, indent=None if args.compact else 2)
     print(text)
     return 0

@@ -86,6 +86,10 @@ def cmd_run(args) -> int:
     except ControlError as exc:
         print(f"cell: {exc}; nothing started", file=sys.stderr)
         return EXIT_CONFIG
+    if args.no_overlap:
+        from cell.config import with_cell
+
+        cfg = with_cell(cfg, overlap_capture=False)
     scenario, seed = _scenario_seed(args, cfg)
     opts = RunOptions(
         sim=args.sim,
@@ -377,7 +381,7 @@ def cmd_eval_grasping(args) -> int:
     from cell.eval_grasping import eval_grasping
 
     result = eval_grasping(args.config, args.scenario, args.episodes, args.seed, args.physics,
-                           args.method)
+                           args.method, overlap=not args.no_overlap)
     print(json.dumps(result) if args.json else json.dumps(result, indent=1))
     return EXIT_OK
 
@@ -476,6 +480,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, help="scenario seed")
     r.add_argument("--max-cycles", type=int, help="stop after this many cycles")
     r.add_argument("--speed", type=float, help="simulated seconds per wall second (inf: no waiting)")
+    r.add_argument("--no-overlap", action="store_true", help="capture at home only, not while "
+                   "the arm carries an object to the bin (cell.overlap_capture)")
     r.add_argument("--physics", choices=("geometric", "mujoco"),
                    help="with --sim: grasp outcomes from the gripper twin's geometric rules or "
                         "from MuJoCo contact physics (default: the system file's sim.physics)")
@@ -535,6 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--scenarios", default="1-6", help="e.g. 1-6 or 1,3")
     bs.add_argument("--seeds", default="0-2", help="e.g. 0-4")
     bs.add_argument("--speed", type=float, default=float("inf"), help="speed factor (default inf)")
+    bs.add_argument("--no-overlap", action="store_true", help="capture at home only")
     bs.add_argument("--physics", choices=("geometric", "mujoco"),
                     help="grasp outcomes: geometric rules or MuJoCo (default: each file's sim.physics)")
     bs.add_argument("--compact", action="store_true", help="one-line JSON")
@@ -624,6 +631,7 @@ def build_parser() -> argparse.ArgumentParser:
     eg.add_argument("--scenario", type=int, choices=range(1, 7), required=True)
     eg.add_argument("--episodes", type=int, default=5)
     eg.add_argument("--seed", type=int, default=0, help="first world seed (episode i: seed + i)")
+    eg.add_argument("--no-overlap", action="store_true", help="capture at home only")
     eg.add_argument("--physics", choices=("geometric", "mujoco"),
                     help="grasp outcomes from (default: the system's sim.physics)")
     eg.add_argument("--method", choices=METHODS, help="detector (default: the system's)")

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import zipfile
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from functools import lru_cache
 from itertools import product
 from pathlib import Path
@@ -32,6 +32,7 @@ from hal import registry
 from hal.errors import UnknownDriver
 from hal.options import STRICT, FilePath, Host, Text
 from motion.datasheets import bounds_for, limit_violations, reach_sphere
+from motion.types import LinkGeometry
 from perception.safe_yaml import YamlRefused, load_yaml_file
 from perception.types import PerceptionParams
 
@@ -44,7 +45,9 @@ MAX_TCP_SPEED_M_S = 1.0  # collaborative picking; faster needs its own risk asse
 MAX_MOVE_TIMEOUT_S = 600.0  # a silent controller faults the run within 10 minutes
 MAX_DEPTH_M = 20.0  # far end of a depth camera's range
 MAX_IMAGE_PX = 16384  # image width or height
+MAX_CAPTURE_S = 10.0  # one capture (exposure to last byte); slower is a stalled camera
 MAX_GRIPPER_M = 0.5  # gripper opening and pad sizes
+MAX_CAPSULE_M = 0.5  # radius of a link or gripper capsule (robot geometry)
 MAX_CLOSE_TIME_S = 10.0
 MAX_GRIP_FORCE_N = 1000.0  # parallel jaws (datasheets: 2F-85 20-235 N, AG-95 45-160 N)
 MAX_PERCEPTION_M = 1.0  # any perception length (voxel, radii, distances): the pick area is < 1 m
@@ -99,12 +102,44 @@ class LimitsCfg(Strict):
         return self
 
 
+_GEOMETRY = LinkGeometry()  # defaults of a robot file without `geometry:`
+
+
+class LinkCapsuleCfg(Strict):
+    """Capsule around link i (frame i -> joint i + 1), its tube offset_m along joint i's
+    axis (motion.types.LinkGeometry)."""
+
+    radius_m: _upto(MAX_CAPSULE_M)
+    offset_m: Annotated[float, Field(ge=-MAX_LINK_M, le=MAX_LINK_M)] = 0.0
+
+
+class ToolCapsuleCfg(Strict):
+    """Gripper capsules: body from the flange to length_m (default 70 % of the way to the
+    TCP) along the flange->TCP direction, then a finger either side of the TCP
+    (motion.types.LinkGeometry)."""
+
+    radius_m: _upto(MAX_CAPSULE_M) = _GEOMETRY.tool_radius_m
+    length_m: Annotated[float, Field(ge=0, le=MAX_LINK_M)] | None = None
+    fingers_radius_m: _upto(MAX_CAPSULE_M) = _GEOMETRY.fingers_radius_m
+    fingers_spread_m: Annotated[float, Field(ge=0, le=MAX_CAPSULE_M)] = _GEOMETRY.fingers_spread_m
+    fingers_reach_m: Annotated[float, Field(ge=0, le=MAX_CAPSULE_M)] = _GEOMETRY.fingers_reach_m
+
+
+class GeometryCfg(Strict):
+    links: Annotated[list[LinkCapsuleCfg], Field(min_length=6, max_length=6)] = [
+        LinkCapsuleCfg(radius_m=r, offset_m=o)
+        for r, o in zip(_GEOMETRY.link_radius_m, _GEOMETRY.link_offset_m)]
+    tool: ToolCapsuleCfg = ToolCapsuleCfg()
+
+
 class RobotFile(Strict):
     model: ModelName
     vendor: Text = ""
     kinematics: KinematicsCfg
     limits: LimitsCfg
     home: Vec6
+    # Link and gripper capsules (visibility, rendering); defaults when absent.
+    geometry: GeometryCfg = GeometryCfg()
     driver_defaults: dict[str, Any] = {}
 
     @model_validator(mode="after")
@@ -113,6 +148,14 @@ class RobotFile(Strict):
         for i, q in enumerate(self.home):
             if not lim.position_lower[i] <= q <= lim.position_upper[i]:
                 raise ValueError(f"home[{i}] = {q} rad is outside the joint limits")
+        return self
+
+    @model_validator(mode="after")
+    def _tool_before_tcp(self):
+        length, reach = self.geometry.tool.length_m, math.dist(self.kinematics.tcp.xyz, (0, 0, 0))
+        if length is not None and length > reach + 1e-9:
+            raise ValueError(f"geometry.tool.length_m = {length} m must not pass the TCP "
+                             f"({reach:.3f} m from the flange)")
         return self
 
 
@@ -146,6 +189,9 @@ class CameraFile(Strict):
     depth_range_m: Annotated[list[_upto(MAX_DEPTH_M)], Field(min_length=2, max_length=2)]
     has_color: bool = True
     noise: NoiseCfg = NoiseCfg()
+    # Seconds one capture takes, exposure to frame (the controller's simulated clock
+    # counts it; a capture during the carry hides it).
+    capture_time_s: Annotated[float, Field(ge=0, le=MAX_CAPTURE_S)] = 0.0
     driver_defaults: dict[str, Any] = {}
 
     @model_validator(mode="after")
@@ -290,6 +336,9 @@ class CellCfg(Strict):
     spot_radius_m: _upto(MAX_HEIGHT_M) = 0.02
     max_cycles: Annotated[int, Field(ge=1, le=100_000)] = 40
     move_timeout_s: _upto(MAX_MOVE_TIMEOUT_S) = 30.0
+    # Capture and detect the next frame while the arm carries an object to the bin, once
+    # it is out of the camera's view of the pick area (cell/prefetch.py).
+    overlap_capture: bool = True
 
 
 class SimCfg(Strict):
@@ -299,6 +348,13 @@ class SimCfg(Strict):
     # How grasps turn out: `geometric` (the gripper twin's rules on the meshes) or `mujoco`
     # (contact physics, simulators/physics.py); `cell run --physics` overrides it.
     physics: Literal["geometric", "mujoco"] = "geometric"
+    # Simulated seconds the cell's computer takes per cycle to perceive (frame -> instances)
+    # and to plan (grasps, IK, trajectories); the twins' clock advances by them, so picks
+    # per hour count them. null: the wall time measured on this machine (then simulated
+    # time, and physics, vary from run to run). Defaults: what this 2-core CPU measured
+    # (README "Cycle time": perception 0.3-1.0 s, planning 0.04-0.1 s), rounded up.
+    perception_time_s: Annotated[float, Field(ge=0, le=60.0)] | None = 0.8
+    planning_time_s: Annotated[float, Field(ge=0, le=60.0)] | None = 0.1
 
 
 class ControlCfg(Strict):
@@ -580,6 +636,12 @@ def _checkpoint_problems(system: SystemFile, file: str, path: Path, load: bool) 
 
 
 # ---------------------------------------------------------------- loading
+def with_cell(cfg: SystemConfig, **changes) -> SystemConfig:
+    """`cfg` with some of its `cell:` settings changed (a command-line override)."""
+    cell = cfg.system.cell.model_copy(update=changes)
+    return replace(cfg, system=cfg.system.model_copy(update={"cell": cell}))
+
+
 def load_system(path: str | Path) -> SystemConfig:
     """Load and validate a system file and the device model files it names; raise
     ConfigError listing every problem found."""

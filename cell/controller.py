@@ -33,6 +33,7 @@ import numpy as np
 
 from cell.config import SystemConfig
 from cell.machine import ACTIVE, PAUSABLE, State, attach_machine
+from cell.prefetch import Prefetch, Prefetched
 from cell.wiring import Devices, T_base_cam_of, pick_area_of
 from hal.base import ArmState, Frame
 from hal.errors import DeviceError, DeviceFault
@@ -40,6 +41,7 @@ from motion.errors import MotionError
 from motion.ik import solve_ik
 from motion.trajectory import plan_joint_move, plan_linear_move
 from motion.types import JointTrajectory
+from motion.visibility import ViewVolume
 from perception.deproject import frame_to_cloud
 from perception.errors import PerceptionError
 from perception.grasp_planner import (FailedGrasp, GraspPlan, GripperGeometry, plan_grasps,
@@ -86,6 +88,8 @@ class CycleRecord:
     # Instances with SC >= C_theta that were not chosen, each with why (and its candidates
     # per reason); grasp candidates that motion planning refused.
     rejected: list[dict] = field(default_factory=list)
+    # The frame was captured while the arm carried the previous object to the bin.
+    overlapped: bool = False
     wall_s: float = 0.0
     sim_s: float | None = None
 
@@ -158,6 +162,11 @@ class CellController:
         self.instances: list[Instance] = []
         self.grasp: GraspCandidate | None = None
         self.approach_plan: list[JointTrajectory] = []
+        self.held_radius_m = 0.0  # how far the chosen object reaches from the TCP
+        # the overlapped capture of the next frame (cell.prefetch), and its result
+        self.view = ViewVolume(self.T_base_cam, self.pick_area.min_m, self.pick_area.max_m)
+        self._prefetch: Prefetch | None = None
+        self._prefetched: Prefetched | None = None
         attach_machine(self)
         self._actions = {
             State.homing: self._home,
@@ -360,6 +369,7 @@ class CellController:
             with self._cv:
                 state = self._next_step()
                 if state is None:
+                    self._drop_prefetch()
                     self._running = False
                     self._changed()
                     return self._end_name()
@@ -445,6 +455,7 @@ class CellController:
         the fault path down with it: a failure here is logged, not raised."""
         with self._cv:
             self._overtaken = None
+        self._drop_prefetch()  # a frame from before the stop: the scene may change meanwhile
         if self.rec is not None:
             self.rec.outcome, self.rec.reason = outcome, reason
             try:
@@ -532,6 +543,7 @@ class CellController:
 
     # ------------------------------------------------------------ state actions
     def _home(self) -> str:
+        self._drop_prefetch()  # after a reset or a stop: the scene may have changed since
         self._execute([self._joint_move(self.dev.model.spec.home_rad, "home")])
         if self.holding and self.dev.gripper.width_m() < self.cfg.gripper.min_width_m:
             log.warning("the object held at the e-stop or fault is no longer in the gripper")
@@ -545,20 +557,99 @@ class CellController:
         return "homed"
 
     def _capture(self) -> str:
+        """The frame the prefetch took during the carry, when there is one; else a capture
+        now (the arm is home, out of the camera's view)."""
+        pre = self._take_prefetch()
+        if pre is not None and pre.frame is None:
+            raise pre.error  # the camera failed during the carry: a fault, as here
+        if pre is not None:
+            self.frame, self._prefetched, self.rec.overlapped = pre.frame, pre, True
+            if self.dev.sim is not None and pre.ready_sim_s is not None:
+                self.dev.sim.wait_until(pre.ready_sim_s)  # perception may outlast the return
+            return "captured"
         self.frame = self.dev.camera.capture(timeout_s=5.0)
+        self._spend(self.cfg.camera.capture_time_s)
         return "captured"
 
-    def _detect(self) -> str:
+    def _perceive(self, f: Frame) -> tuple[PointCloud, list[Instance], float]:
+        """Frame → base-frame cloud (eq. 3) → instances with SC (eq. 5); and the ms it took."""
         t0 = time.perf_counter()
-        f = self.frame
         k = f.intrinsics  # a frame whose size disagrees with its intrinsics is refused
-        self.cloud = frame_to_cloud(f.depth_m, f.K, self.T_base_cam, f.color,
-                                    size_px=(k.width_px, k.height_px))
-        self.instances = self.detector.detect(self.cloud, self.pick_area.min_m, self.pick_area.max_m)
-        self.rec.perception_ms = round((time.perf_counter() - t0) * 1e3, 2)
+        cloud = frame_to_cloud(f.depth_m, f.K, self.T_base_cam, f.color,
+                               size_px=(k.width_px, k.height_px))
+        instances = self.detector.detect(cloud, self.pick_area.min_m, self.pick_area.max_m)
+        return cloud, instances, (time.perf_counter() - t0) * 1e3
+
+    def _detect(self) -> str:
+        pre, self._prefetched = self._prefetched, None
+        if pre is not None and pre.error is not None:
+            raise pre.error  # perception of the overlapped frame failed: as it would here
+        if pre is not None:
+            self.cloud, self.instances, ms = pre.cloud, pre.instances, pre.perception_ms
+        else:
+            self.cloud, self.instances, ms = self._perceive(self.frame)
+            self._spend(self._compute_s("perception", ms / 1e3))
+        self.rec.perception_ms = round(ms, 2)
         self.rec.n_instances = len(self.instances)
         self.rec.scores = [round(float(i.score), 4) for i in self.instances]
         return "detected"
+
+    def _spend(self, seconds: float) -> None:
+        """The cell's compute time passes on the twins' simulated clock (a real cell waits
+        for it at home); nothing to do on hardware, whose clock is the wall."""
+        if self.dev.sim is not None:
+            self.dev.sim.advance(seconds)
+
+    def _compute_s(self, kind: str, measured_s: float) -> float:
+        """Simulated seconds of perception or planning: the system file's sim.<kind>_time_s,
+        or what was measured when that is null (cell.config.SimCfg)."""
+        fixed = getattr(self.cfg.system.sim, f"{kind}_time_s")
+        return measured_s if fixed is None else fixed
+
+    # ------------------------------------------------------------ overlapped capture
+    def _start_prefetch(self, carry: JointTrajectory) -> None:
+        if not self.cfg.system.cell.overlap_capture or self.stop_requested:
+            return
+        self._prefetch = Prefetch(self.dev.arm, self.dev.camera, self.dev.model, self.view,
+                                  carry, self.held_radius_m, self._perceive, self.dev.sim,
+                                  capture_time_s=self.cfg.camera.capture_time_s,
+                                  timeout_s=self.cfg.system.cell.move_timeout_s,
+                                  perception_time_s=self.cfg.system.sim.perception_time_s).start()
+
+    def _take_prefetch(self) -> Prefetched | None:
+        pre, self._prefetch = self._prefetch, None
+        if pre is None:
+            return None
+        result = pre.take(timeout_s=self.cfg.system.cell.move_timeout_s)
+        if result is None:
+            log.info("capturing at home instead of during the carry: %s", pre.why_not)
+        return result
+
+    def _drop_prefetch(self, keep_failure: bool = False) -> None:
+        """Cancel the overlapped capture; with keep_failure, one whose camera failed stays,
+        so that the next capture raises its error (a fault, as a capture at home)."""
+        pre = self._prefetch
+        if keep_failure and pre is not None and pre.failed:
+            return
+        if pre is not None:
+            pre.cancel()
+        self._prefetch = self._prefetched = None
+
+    def _skip_home(self) -> bool:
+        """After a place: the next frame is already taken (arm out of view), so the arm goes
+        from the bin straight to the next object — unless the run is about to stop."""
+        pre = self._prefetch
+        with self._cv:
+            ending = (self.stop_requested or self._exit_requested
+                      or self._cycles_this_start >= self.max_cycles)
+        if pre is None or ending or not pre.wait_captured(timeout_s=2.0):
+            return False
+        return True
+
+    def _go_home_if_away(self) -> None:
+        home = self.dev.model.spec.home_rad
+        if np.max(np.abs(self.dev.arm.get_joint_positions() - home)) > 1e-3:
+            self._execute([self._joint_move(home, "home")])
 
     # At most this many grasp candidates go to IK and trajectory planning per cycle (each
     # costs a few ms); the planner ranks them, so the first usually plans.
@@ -638,8 +729,13 @@ class CellController:
                                   "selection": plan.selection,
                                   "checks": grasp.checks}
                 self._note_refused(refused)
+                pts = self.cloud.p_base[next(i for i in ranked if i.instance_id == inst_id).point_idx]
+                self.held_radius_m = float(np.max(np.linalg.norm(
+                    pts - grasp.T_base_tcp[:3, 3], axis=1), initial=0.0))
+                self._spend(self._compute_s("planning", self.rec.planning_ms / 1e3))
                 return "selected"
         self._note_refused(refused)
+        self._go_home_if_away()  # the last retreat may have skipped home (overlapped capture)
         gone = self.given_up_spots()
         if not ranked:
             self.end_reason = f"no instance scores >= C_theta={s.perception.c_theta}"
@@ -712,7 +808,9 @@ class CellController:
         place = self.cfg.system.place
         T_place = tool_down_pose(np.asarray(place.xyz, dtype=float), place.yaw_rad)
         q_place = self._ik(T_place, self.dev.arm.get_joint_positions())
-        self._execute([self._joint_move(q_place, "to_place")])
+        carry = self._joint_move(q_place, "to_place")
+        self._start_prefetch(carry)
+        self._execute([carry])
         lost = self.dev.gripper.width_m() < self.cfg.gripper.min_width_m
         self.dev.gripper.open(timeout_s=5.0)
         self.holding = False
@@ -731,5 +829,8 @@ class CellController:
             T_up = T_now.copy()
             T_up[2, 3] = floor_z
             self._execute([self._linear_move(self.dev.arm.get_joint_positions(), T_up, "retreat_up")])
+        if self.rec.outcome == "placed" and self._skip_home():
+            return "retreated"  # the next frame is taken: from the bin to the next object
+        self._drop_prefetch(keep_failure=True)
         self._execute([self._joint_move(self.dev.model.spec.home_rad, "home")])
         return "retreated"

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cell.config import METHODS, load_system
+from cell.config import METHODS, load_system, with_cell
 from cell.runner import RunOptions, run_cell
 from cell.wiring import build_detector, build_devices, capture_rig_of_system, pick_area_of
 from perception.evaluation import recognition_rate
@@ -56,13 +56,13 @@ def _first_capture_recognition(cfg_path: str, devices, detector, seed: int) -> t
 
 def eval_grasping(config: str, scenario: int, episodes: int, seed: int,
                   physics: str | None = None, method: str | None = None,
-                  speed_factor: float = math.inf) -> dict:
+                  speed_factor: float = math.inf, overlap: bool = True) -> dict:
     """`episodes` runs of `config`'s twins on `scenario`; the figures of the module
-    docstring, plus per-episode rows."""
+    docstring, plus per-episode rows. `overlap` False: capture at home only."""
     if method is not None and method not in METHODS:
         raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
     logging.getLogger("cell").setLevel(logging.ERROR)
-    cfg = load_system(config)
+    cfg = with_cell(load_system(config), overlap_capture=overlap)
     method = method or cfg.system.perception.method
     detector = build_detector(cfg, method=method)
     scenes, rows, reasons = [], [], Counter()
@@ -87,7 +87,7 @@ def eval_grasping(config: str, scenario: int, episodes: int, seed: int,
     sim_s = sum(r["sim_s"] for r in rows)
     return {
         "config": config, "scenario": scenario, "episodes": episodes, "seed": seed,
-        "physics": physics or cfg.system.sim.physics, "method": method,
+        "physics": physics or cfg.system.sim.physics, "method": method, "overlap": overlap,
         "recognition_rate": _pct(recognition_rate(scenes, cfg.system.perception.c_theta,
                                                   min_points=cfg.system.perception.n_theta)),
         "grasp_success": _pct(placed / attempts if attempts else math.nan),

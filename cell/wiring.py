@@ -68,6 +68,7 @@ def camera_spec_of(cfg: SystemConfig) -> CameraSpec:
         noise=DepthNoise(**cam.noise.model_dump()),
         serial=str(cfg.system.camera.options.get("serial", cam.driver_defaults.get("serial", ""))),
         has_color=cam.has_color,
+        capture_time_s=cam.capture_time_s,
     )
 
 

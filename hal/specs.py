@@ -34,6 +34,7 @@ class CameraSpec:
     noise: DepthNoise
     serial: str = ""
     has_color: bool = True
+    capture_time_s: float = 0.0  # one capture, exposure to frame (the cell waits this long)
 
 
 @dataclass(frozen=True)

@@ -25,12 +25,38 @@ class JointLimits:
 
 
 @dataclass(frozen=True)
+class LinkGeometry:
+    """Capsules around the arm's links and the gripper (metres), for visibility and
+    rendering (motion.robot.RobotModel.link_capsules).
+
+    Link i runs from the origin of frame i to that of joint i + 1 (frame 0: the base;
+    link 5 ends at joint 6, the flange). Its origin offset d (in frame i, whose z is
+    joint i's axis) is followed as the arm is built: from frame i's origin out along
+    the axis by `link_offset_m[i]` (a joint housing), then across to the next joint at
+    that lateral offset (the link's tube), then along the axis to the next origin (the
+    next housing). The gripper: a body capsule from the flange to `tool_length_m`
+    along the flange→TCP direction (its far end exactly there), then one capsule per
+    finger from there to `fingers_reach_m` past the TCP (the fingertips, its cap
+    included), `fingers_spread_m` either side of the TCP along the closing axis (TCP x):
+    the fingers with the jaws fully open, so the space between them stays visible."""
+
+    link_radius_m: tuple[float, ...] = (0.075, 0.07, 0.06, 0.05, 0.045, 0.045)
+    link_offset_m: tuple[float, ...] = (0.0,) * 6
+    tool_radius_m: float = 0.06
+    tool_length_m: float | None = None  # None: 70 % of the flange→TCP distance
+    fingers_radius_m: float = 0.013  # each finger
+    fingers_spread_m: float = 0.045  # finger axis from the TCP, jaws open
+    fingers_reach_m: float = 0.02  # fingertips past the TCP along tool z
+
+
+@dataclass(frozen=True)
 class RobotSpec:
     name: str
     joints: tuple[JointOrigin, ...]  # six revolute joints about local z
     limits: JointLimits
     T_flange_tcp: np.ndarray  # 4×4, gripper TCP in the flange frame
     home_rad: np.ndarray  # a safe, collision-free joint configuration
+    geometry: LinkGeometry = field(default_factory=LinkGeometry)
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,9 @@
 """Digital twin of a 6-axis arm: plays joint trajectories on the simulated clock.
 
-Each trajectory sample moves the shared TCP pose, advances `SimContext.sim_time_s` by its
-interval (physics, when on, steps over it towards that pose), and waits
-interval / speed_factor of wall time (no wait when it is inf).
+Each trajectory sample moves the shared TCP pose (and the joints the camera twin renders
+the arm at), advances `SimContext.sim_time_s` by its interval (physics, when on, steps
+over it towards that pose), and waits interval / speed_factor of wall time (no wait when
+it is inf).
 """
 
 from __future__ import annotations
@@ -48,7 +49,9 @@ class SimArm(Arm):
 
     # ------------------------------------------------------------ lifecycle
     def _connect(self, timeout_s: float) -> None:
-        self.sim.set_tcp(self.model.fk(self.get_joint_positions()))
+        q = self.get_joint_positions()
+        self.sim.arm_model, self.sim.arm_q_rad = self.model, q  # what the camera twin renders
+        self.sim.set_tcp(self.model.fk(q))
 
     def _close(self) -> None:
         self.stop()
@@ -76,12 +79,15 @@ class SimArm(Arm):
                     f"trajectory {trajectory.label!r} ({trajectory.duration_s:.2f} s) did not "
                     f"finish within {timeout_s:.2f} s of wall time"
                 )
+            q = trajectory.q_rad[i].copy()
             with self._lock:
-                self._q = trajectory.q_rad[i].copy()
+                self._q = q
                 self._qd = trajectory.qd_rad_s[i].copy()
             # The sample's TCP first, then its interval: physics (sim.physics: mujoco) steps
-            # the hand towards the pose the arm reaches at the end of the interval.
-            self.sim.set_tcp(self.model.fk(trajectory.q_rad[i]))
+            # the hand towards the pose the arm reaches at the end of the interval. The
+            # camera twin renders the arm at q (never changed in place: _q is replaced).
+            self.sim.arm_q_rad = q
+            self.sim.set_tcp(self.model.fk(q))
             self.sim.advance(float(t[i] - t[i - 1]))
         self._finish(ArmState.IDLE)
         return MoveResult(completed=True, duration_s=trajectory.duration_s)

@@ -4,6 +4,15 @@ model and hand-eye pose, then applies that camera's depth-noise model.
 Depth is z in the camera frame (each ray's direction has unit camera-frame z, so the hit
 parameter is the depth). Per-capture noise is seeded from (sim.seed, capture number), so
 a run is reproducible capture by capture.
+
+The arm (SimContext.arm_model at arm_q_rad, set by the arm twin) is rendered too: its link
+and gripper capsules (RobotModel.capsule_arrays) as meshes in a small second raycasting
+scene, cast only for the pixels its silhouette can cover; the nearer hit wins, and arm
+pixels get ARM_LABEL. The world's noise is drawn exactly as without an arm, so a frame
+in which the arm is out of the image is the frame of an arm-less capture; the arm's
+pixels and their neighbours are noised from a second stream (sim.seed, capture number,
+1). A capture does not advance the simulated clock: the cell controller accounts the
+camera's capture_time_s (it may capture while the arm moves, whose twin owns the clock).
 """
 
 from __future__ import annotations
@@ -25,6 +34,12 @@ from simulators.context import SimContext
 from simulators.world import SimObject
 
 BACKGROUND_LABEL = -1  # static structure or no hit
+ARM_LABEL = -2  # the robot arm or its gripper
+# Painted cobot links (light grey-white) and an anodised gripper (dark grey), RGB 0..255.
+_ARM_RGB = (214, 217, 220)
+_GRIPPER_RGB = (72, 74, 78)
+_CAPSULE_SEGMENTS = 16  # mesh vertices around a capsule
+_CAPSULE_RINGS = 4  # rings per hemispherical cap, the equator included
 _LIGHT_DIR_BASE = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])  # towards the lamp
 _AMBIENT = 0.35  # share of the colour a surface keeps when facing away from the light
 CAMERA_FAULTS = ("timeout", "negative", "nan", "cropped")  # SimCamera.inject_fault kinds
@@ -62,12 +77,70 @@ def _build_scene(items: list[tuple[SimObject, int]]) -> _Scene:
     return _Scene(raycaster, np.array(labels, np.int32), np.array(colors, np.float32))
 
 
-def camera_rays(spec: CameraSpec, T_base_cam: np.ndarray) -> np.ndarray:
+def _capsule_template() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit capsule mesh: vertices (V, 3) on the unit sphere, whether each belongs to the
+    p1 end (V,) and triangles (T, 3). The sphere is split at the equator (a ring for each
+    end), so moving the p1 half to p1 and scaling by r gives the capsule."""
+    n, m = _CAPSULE_SEGMENTS, _CAPSULE_RINGS
+    lon = 2 * np.pi * np.arange(n) / n
+    lat = np.concatenate([-np.pi / 2 + (np.pi / 2) * np.arange(1, m + 1) / m,  # p0 cap
+                          (np.pi / 2) * np.arange(0, m) / m])  # p1 cap, from its equator
+    rings = np.stack([np.cos(lat)[:, None] * np.cos(lon), np.cos(lat)[:, None] * np.sin(lon),
+                      np.broadcast_to(np.sin(lat)[:, None], (len(lat), n))], axis=-1)
+    verts = np.vstack([[0.0, 0.0, -1.0], rings.reshape(-1, 3), [0.0, 0.0, 1.0]])
+    upper = np.zeros(len(verts), dtype=bool)
+    upper[1 + m * n:] = True
+    ring = lambda k: 1 + k * n + np.arange(n)  # noqa: E731 - vertex ids of ring k
+    tris = [np.stack([np.zeros(n, int), np.roll(ring(0), -1), ring(0)], axis=1)]
+    for k in range(2 * m - 1):
+        a, b = ring(k), ring(k + 1)
+        tris += [np.stack([a, np.roll(a, -1), b], 1), np.stack([np.roll(a, -1), np.roll(b, -1), b], 1)]
+    top = len(verts) - 1
+    tris.append(np.stack([np.full(n, top), ring(2 * m - 1), np.roll(ring(2 * m - 1), -1)], axis=1))
+    return verts, upper, np.vstack(tris)
+
+
+_CAPSULE = _capsule_template()
+
+
+def capsule_meshes(p0: np.ndarray, p1: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Triangle meshes of capsules (segments p0–p1 (n, 3), radii (n,)): vertices
+    (n, V, 3) on the capsules' surfaces (the facets lie just inside) and triangles
+    (n, T, 3) indexing each capsule's own vertices."""
+    verts, upper, tris = _CAPSULE
+    axis = p1 - p0
+    length = np.linalg.norm(axis, axis=1)
+    w = np.where(length[:, None] > 1e-9, axis / np.maximum(length, 1e-12)[:, None], [0.0, 0.0, 1.0])
+    helper = np.where(np.abs(w[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    e1 = np.cross(w, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(w, e1)
+    basis = np.stack([e1, e2, w], axis=1)  # (n, 3, 3): rows are the local axes in base
+    local = np.einsum("vj,nji->nvi", verts, basis) * radius[:, None, None]
+    ends = np.where(upper[None, :, None], p1[:, None, :], p0[:, None, :])
+    return local + ends, np.broadcast_to(tris, (len(p0),) + tris.shape)
+
+
+@dataclass(frozen=True)
+class _ArmScene:
+    """Raycasting scene of the arm at one joint vector, the image rectangle its
+    silhouette can cover (rows v0:v1, columns u0:u1; empty: not in the image) and a
+    colour per capsule."""
+
+    raycaster: o3d.t.geometry.RaycastingScene | None
+    rect: tuple[int, int, int, int]
+    colors: np.ndarray  # (n_capsules, 3) float32
+
+
+def camera_rays(spec: CameraSpec, T_base_cam: np.ndarray,
+                rect: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """(H, W, 6) float32 rays in the base frame: origin, direction with camera z = 1
-    through each pixel centre (u, v) = (column, row)."""
+    through each pixel centre (u, v) = (column, row); with `rect` (v0, v1, u0, u1), only
+    the rays of rows v0:v1 and columns u0:u1."""
     K = spec.intrinsics
-    u = (np.arange(K.width_px) - K.cx) / K.fx
-    v = (np.arange(K.height_px) - K.cy) / K.fy
+    v0, v1, u0, u1 = rect or (0, K.height_px, 0, K.width_px)
+    u = (np.arange(u0, u1) - K.cx) / K.fx
+    v = (np.arange(v0, v1) - K.cy) / K.fy
     d_cam = np.stack(np.broadcast_arrays(u[None, :], v[:, None], 1.0), axis=-1)
     d_base = d_cam @ T_base_cam[:3, :3].T
     origin = np.broadcast_to(T_base_cam[:3, 3], d_base.shape)
@@ -145,6 +218,8 @@ class SimCamera(Camera):
         self._rays = o3d.core.Tensor(camera_rays(spec, self.T_base_cam))
         self._scene: _Scene | None = None
         self._scene_key: tuple[int, int, int | None] | None = None
+        self._arm_scene: _ArmScene | None = None
+        self._arm_key: tuple[int, bytes] | None = None
         self._n_captures = 0
         self._fault_lock = threading.Lock()
         self.injected_fault: str | None = None  # spoils the next capture (inject_fault)
@@ -154,6 +229,7 @@ class SimCamera(Camera):
 
     def _close(self) -> None:
         self._scene = self._scene_key = None
+        self._arm_scene = self._arm_key = None
 
     @property
     def serial(self) -> str:
@@ -170,6 +246,41 @@ class SimCamera(Camera):
                       if o.on_table or o.obj_id == self._sim.held_obj_id]
             self._scene, self._scene_key = _build_scene(items), key
         return self._scene
+
+    def _current_arm_scene(self, model, q: np.ndarray) -> _ArmScene:
+        """The arm's raycasting scene at joints q; rebuilt only when q (or the model)
+        changed, so captures of an arm at rest reuse it."""
+        q = np.asarray(q, dtype=float)
+        key = (id(model), q.tobytes())
+        if key != self._arm_key:
+            self._arm_scene, self._arm_key = self._build_arm_scene(model, q), key
+        return self._arm_scene
+
+    def _build_arm_scene(self, model, q: np.ndarray) -> _ArmScene:
+        p0, p1, radius = model.capsule_arrays(q)
+        verts, tris = capsule_meshes(p0, p1, radius)
+        colors = np.array([_GRIPPER_RGB if name.startswith("gripper") else _ARM_RGB
+                           for name in model.capsule_names], np.float32)
+        # The pixels the silhouette can cover: the bounding box of the projected mesh
+        # vertices (the mesh is convex per capsule), a pixel of margin; the whole image
+        # when a vertex is at or behind the camera plane.
+        K = self.spec.intrinsics
+        T = self.T_base_cam
+        p_cam = (verts.reshape(-1, 3) - T[:3, 3]) @ T[:3, :3]
+        if np.any(p_cam[:, 2] <= 1e-3):
+            rect = (0, K.height_px, 0, K.width_px)
+        else:
+            u = K.fx * p_cam[:, 0] / p_cam[:, 2] + K.cx
+            v = K.fy * p_cam[:, 1] / p_cam[:, 2] + K.cy
+            rect = (max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 2, K.height_px),
+                    max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 2, K.width_px))
+        if rect[0] >= rect[1] or rect[2] >= rect[3]:
+            return _ArmScene(None, rect, colors)
+        raycaster = o3d.t.geometry.RaycastingScene()
+        for v, t in zip(verts, tris):  # geometry id = capsule index
+            raycaster.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
+                                    o3d.core.Tensor(np.ascontiguousarray(t, dtype=np.uint32)))
+        return _ArmScene(raycaster, rect, colors)
 
     def inject_fault(self, kind: str) -> None:
         """Test hook: the next capture fails (`timeout`: DeviceTimeout, a camera that stops
@@ -193,32 +304,93 @@ class SimCamera(Camera):
 
     def capture_with_labels(self, timeout_s: float = 2.0) -> tuple[Frame, np.ndarray]:
         """A frame plus the H×W int32 id of the object each pixel's ray hits (-1: static
-        structure or nothing). Labels ignore dropout and holes; mask with depth_m > 0."""
+        structure or nothing, ARM_LABEL: the arm or its gripper). Labels ignore dropout
+        and holes; mask with depth_m > 0."""
         self._require_connected()
         with self._sim.lock:
             scene = self._current_scene()
             stamp_s = self._sim.sim_time_s
             seed = self._sim.seed
+            arm_model, arm_q = self._sim.arm_model, self._sim.arm_q_rad
+            arm = None if arm_model is None or arm_q is None else \
+                self._current_arm_scene(arm_model, arm_q)
         hit = scene.raycaster.cast_rays(self._rays)
         t_hit = hit["t_hit"].numpy()
         geometry = hit["geometry_ids"].numpy()
         index = np.where(geometry == o3d.t.geometry.RaycastingScene.INVALID_ID,
                          len(scene.labels) - 1, geometry).astype(np.int64)
         clean = np.where(np.isfinite(t_hit), t_hit, 0.0).astype(np.float32)
-        rng = np.random.default_rng([seed, self._n_captures])
+        capture = self._n_captures
+        rng = np.random.default_rng([seed, capture])
         self._n_captures += 1
         spec = self.spec
+        normals = hit["primitive_normals"].numpy()
         depth = apply_depth_noise(clean, spec.noise, spec.depth_min_m, spec.depth_max_m, rng)
-        color = self._shade(scene, index, hit["primitive_normals"].numpy()) if spec.has_color else None
+        color = self._shade(scene, index, normals) if spec.has_color else None
+        labels = np.take(scene.labels, index)
+        if arm is not None and arm.raycaster is not None:
+            self._overlay_arm(arm, t_hit, clean, depth, color, labels,
+                              np.random.default_rng([seed, capture, 1]))
         frame = Frame(depth_m=depth, intrinsics=spec.intrinsics, T_base_cam=self.T_base_cam.copy(),
                       stamp_s=stamp_s, serial=self._serial, color=color)
-        return frame, np.take(scene.labels, index)
+        return frame, labels
+
+    def _rays_in(self, rect: tuple[int, int, int, int]) -> np.ndarray:
+        """camera_rays of the pixels in rect (v0, v1, u0, u1), computed in float32 (the
+        arm's rays: ~4× faster than slicing the stored tensor)."""
+        K = self.spec.intrinsics
+        v0, v1, u0, u1 = rect
+        R = self.T_base_cam[:3, :3].astype(np.float32)
+        u = ((np.arange(u0, u1) - K.cx) / K.fx).astype(np.float32)
+        v = ((np.arange(v0, v1) - K.cy) / K.fy).astype(np.float32)
+        rays = np.empty((v1 - v0, u1 - u0, 6), dtype=np.float32)
+        rays[..., :3] = self.T_base_cam[:3, 3]
+        rays[..., 3:] = R[:, 2]
+        rays[..., 3:] += u[None, :, None] * R[:, 0]
+        rays[..., 3:] += v[:, None, None] * R[:, 1]
+        return rays
+
+    def _overlay_arm(self, arm: _ArmScene, t_world: np.ndarray, clean: np.ndarray,
+                     depth: np.ndarray, color: np.ndarray | None, labels: np.ndarray,
+                     rng: np.random.Generator) -> None:
+        """Draw the arm into the frame arrays (in place) where it is nearer than the
+        world: its depth, noised with its neighbours from `rng` on the combined clean
+        depth, its shaded colour and ARM_LABEL."""
+        v0, v1, u0, u1 = arm.rect
+        hit = arm.raycaster.cast_rays(o3d.core.Tensor(self._rays_in(arm.rect)))
+        t_arm = hit["t_hit"].numpy()
+        wins = np.isfinite(t_arm) & ~(t_world[v0:v1, u0:u1] <= t_arm)
+        if not wins.any():
+            return
+        # Noise on a window two pixels wider than the arm's box, so that every pasted
+        # pixel (the arm's, and its 4-neighbours: edges the arm makes) sees its neighbours.
+        H, W = clean.shape
+        w0, w1, x0, x1 = max(v0 - 2, 0), min(v1 + 2, H), max(u0 - 2, 0), min(u1 + 2, W)
+        inner = (slice(v0 - w0, v1 - w0), slice(u0 - x0, u1 - x0))
+        arm_px = np.zeros((w1 - w0, x1 - x0), dtype=bool)
+        arm_px[inner] = wins
+        window = clean[w0:w1, x0:x1].copy()
+        window[arm_px] = t_arm[wins]
+        spec = self.spec
+        noisy = apply_depth_noise(window, spec.noise, spec.depth_min_m, spec.depth_max_m, rng)
+        paste = ndimage.binary_dilation(arm_px)  # the arm and its 4-neighbours
+        depth[w0:w1, x0:x1][paste] = noisy[paste]
+        labels[v0:v1, u0:u1][wins] = ARM_LABEL
+        if color is not None:
+            ids = hit["geometry_ids"].numpy()[wins].astype(np.int64)
+            rgb = np.take(arm.colors, ids, axis=0)
+            rgb *= _gain(hit["primitive_normals"].numpy()[wins])[:, None]
+            color[v0:v1, u0:u1][wins] = rgb.astype(np.uint8)
 
     @staticmethod
     def _shade(scene: _Scene, index: np.ndarray, normals_base: np.ndarray) -> np.ndarray:
         """Lambertian shading of each surface's colour under one distant light."""
-        lambert = np.clip(normals_base @ _LIGHT_DIR_BASE.astype(np.float32), 0.0, 1.0)
-        gain = np.float32(_AMBIENT) + np.float32(1.0 - _AMBIENT) * lambert
         rgb = np.take(scene.colors, index, axis=0)  # np.take: ~4× faster than fancy indexing
-        rgb *= gain[..., None]
+        rgb *= _gain(normals_base)[..., None]
         return rgb.astype(np.uint8)
+
+
+def _gain(normals_base: np.ndarray) -> np.ndarray:
+    """Lambertian gain of surfaces with these normals under the one distant light."""
+    lambert = np.clip(normals_base @ _LIGHT_DIR_BASE.astype(np.float32), 0.0, 1.0)
+    return np.float32(_AMBIENT) + np.float32(1.0 - _AMBIENT) * lambert

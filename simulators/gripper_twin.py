@@ -187,9 +187,11 @@ class SimGripper(Gripper):
         self._require_connected()
         self._raise_injected()
         physics = self.sim.physics
+        # Opening travels the stroke left (a gripper already open answers at once).
+        stroke = 1.0 - min(self._opening_m / self.spec.max_opening_m, 1.0)
         if physics is not None:
-            return self._open_physics(physics, timeout_s)
-        self._travel(timeout_s)
+            return self._open_physics(physics, timeout_s, stroke)
+        self._travel(timeout_s, stroke)
         with self.sim.lock:
             if self.sim.held_obj_id is not None:
                 self._release(self.sim.world.get(self.sim.held_obj_id))
@@ -251,10 +253,10 @@ class SimGripper(Gripper):
         self.last_reason = reason
         self._opening_m = 0.0
 
-    def _open_physics(self, physics, timeout_s: float) -> None:
+    def _open_physics(self, physics, timeout_s: float, stroke: float) -> None:
         with self.sim.lock:
             physics.command_jaws(close=False)
-        self._travel(timeout_s)
+        self._travel(timeout_s, stroke)
         with self.sim.lock:
             reason = physics.release(self.sim)
             if reason is not None:
@@ -262,17 +264,18 @@ class SimGripper(Gripper):
             self.sim.held_obj_id = None
             self._opening_m = self.spec.max_opening_m
 
-    def _travel(self, timeout_s: float) -> None:
-        """Jaw travel takes close_time_s of simulated time, close_time_s / speed_factor of
-        wall time; raises DeviceTimeout (after waiting timeout_s) when that is longer."""
-        wall_s = 0.0 if math.isinf(self.sim.speed_factor) else (
-            self.spec.close_time_s / self.sim.speed_factor)
+    def _travel(self, timeout_s: float, stroke: float = 1.0) -> None:
+        """Jaw travel over `stroke` (share of the full stroke) takes that share of
+        close_time_s of simulated time, / speed_factor of wall time; raises DeviceTimeout
+        (after waiting timeout_s) when that is longer."""
+        sim_s = self.spec.close_time_s * stroke
+        wall_s = 0.0 if math.isinf(self.sim.speed_factor) else sim_s / self.sim.speed_factor
         if wall_s > timeout_s:
             time.sleep(max(timeout_s, 0.0))
             self.sim.advance(max(timeout_s, 0.0) * self.sim.speed_factor)
             raise DeviceTimeout(f"jaws need {wall_s:.3f} s to travel, timeout {timeout_s:.3f} s")
         time.sleep(wall_s)
-        self.sim.advance(self.spec.close_time_s)
+        self.sim.advance(sim_s)
 
     def _release(self, obj: SimObject) -> None:
         sim = self.sim

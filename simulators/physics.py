@@ -97,6 +97,7 @@ class Material:
     grip: float | None = None
     torsional_m: float = 0.005
     rolling_m: float = 0.002
+    grip_torsional_m: float | None = None  # against the pads (None: torsional_m)
 
     @property
     def grip_friction(self) -> float:
@@ -111,9 +112,12 @@ MATERIALS: dict[str, Material] = {
     "ring": Material(500.0, 0.5, grip=0.6),
     "capsule": Material(600.0, 0.45, grip=0.6),
     "doll": Material(350.0, 0.6, grip=0.7),
-    # A full 200 mm spray can (~0.39 kg), lacquered smooth: it holds on the table mat but
-    # slides through the pads: 2 μ F = 2.4 N (2F-85, 60 N) / 2.8 N (AG-95, 70 N) < m g = 3.8 N.
-    "long_can": Material(1000.0, 0.3, grip=0.02),
+    # A full 200 mm spray can (~0.39 kg), lacquered smooth: against the pads 2 μ F = 12 N
+    # (2F-85, 60 N) / 14 N (AG-95, 70 N) hold its 3.8 N when it is grasped near its middle,
+    # but the pads touch it along a line (little torsional friction), so grasped some 6 cm
+    # or more off its centre it swings about the jaws and slides out (measured in
+    # tests/test_physics.py), as the paper's cell lost its spray can.
+    "long_can": Material(1000.0, 0.3, grip=0.1, grip_torsional_m=0.0005),
     "mug": Material(2300.0, 0.5, grip=0.6),  # ceramic (the mesh is the mug's walls and floor)
     "bottle": Material(1000.0, 0.4, grip=0.6),  # full
     "bowl": Material(2300.0, 0.5, grip=0.6),
@@ -426,9 +430,10 @@ class MujocoPhysics:
                              f'condim="6" friction="{_f(mat.friction)} {_f(mat.torsional_m)} '
                              f'{_f(mat.rolling_m)}" solref="{sr}" solimp="{si}"/>')
                 mu = _f(mat.grip_friction)
+                pad_torsion = mat.torsional_m if mat.grip_torsional_m is None else mat.grip_torsional_m
                 for pad in ("left_pad", "left_link", "right_pad", "right_link"):
                     pairs.append(f'<pair geom1="{pad}" geom2="{name}" condim="4" friction="{mu} '
-                                 f'{mu} {_f(mat.torsional_m)} 0.0001 0.0001" solref="{sr}" '
+                                 f'{mu} {_f(pad_torsion)} 0.0001 0.0001" solref="{sr}" '
                                  f'solimp="{si}"/>')
             excludes += [f'<exclude body1="finger_{side}" body2="obj{obj.obj_id}"/>'
                          for side in ("left", "right")]

@@ -239,6 +239,7 @@ def test_controller_not_in_remote_mode_is_refused_at_connect(emu):
 def test_controller_tool_other_than_the_models_tcp_is_refused_at_connect(emu):
     d = CFG.robot.model_dump()
     d["kinematics"]["tcp"]["xyz"] = [0.0, 0.0, 0.10]  # 60 mm shorter than the controller's
+    d["geometry"]["tool"]["length_m"] = 0.06  # its gripper body ends before that TCP
     other = RobotModel(robot_spec_from_dict(d))
     arm = EliteArm(other, SafetyLimits(other, workspace_of(CFG)),
                    {"port": emu.port, "monitor_port": emu.monitor_port}, None)

@@ -191,11 +191,16 @@ def test_jaw_travel_honours_the_timeout():
     with pytest.raises(DeviceTimeout):
         gripper.close_jaws(timeout_s=0.02)
     assert time.perf_counter() - t0 < 0.3
-    gripper, _ = make_gripper(speed_factor=25.0, spec=slow)
+    gripper, sim = make_gripper(speed_factor=25.0, spec=slow)
     t0 = time.perf_counter()
-    gripper.open(timeout_s=1.0)
+    gripper.close_jaws(timeout_s=1.0)  # on nothing: the full stroke
     elapsed = time.perf_counter() - t0
     assert 0.5 / 25.0 <= elapsed < 0.5  # sleeps close_time_s / speed_factor of wall time
+    t_sim = sim.sim_time_s
+    gripper.open(timeout_s=1.0)
+    assert sim.sim_time_s - t_sim == pytest.approx(0.5)  # back over the whole stroke
+    gripper.open(timeout_s=1.0)
+    assert sim.sim_time_s - t_sim == pytest.approx(0.5)  # already open: answers at once
 
 
 def test_calls_before_connect_raise():

@@ -14,5 +14,8 @@ noise:  # dense structured light: ~0.1 % of depth, almost no dropout
   edge_dropout_prob: 0.05
   hole_fraction: 0.0
   hole_radius_px: 2
+# One capture: a structured-light pattern sequence, decoding and transfer of a
+# 1624x1240 cloud. ASSUMPTION: 0.4 s (no datasheet value found).
+capture_time_s: 0.4
 driver_defaults:
   serial: ""

@@ -14,5 +14,8 @@ noise:  # stereo: sigma grows with z^2 (subpixel 0.08 px, f 640 px, b 95 mm -> 1
   edge_dropout_prob: 0.6
   hole_fraction: 0.01
   hole_radius_px: 3
+# One capture: a frame at 30 fps (33 ms exposure and stereo matching) plus USB readout.
+# ASSUMPTION: 0.05 s in all (no datasheet figure for trigger-to-frame latency).
+capture_time_s: 0.05
 driver_defaults:
   serial: ""

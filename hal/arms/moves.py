@@ -79,6 +79,9 @@ def checked_line(model: RobotModel, safety: SafetyLimits, q_start_rad: np.ndarra
                  T_base_tcp_goal: np.ndarray, speed_m_s: float) -> JointTrajectory:
     """The planned TCP line q_start → goal, checked by `safety`; SafetyViolation when it
     cannot be planned or leaves the limits / workspace."""
+    problem = safety.check_pose(T_base_tcp_goal)  # the goal first: the clearest reason
+    if problem is not None:
+        raise SafetyViolation(f"linear move refused: {problem}")
     try:
         plan = plan_linear_move(model, q_start_rad, T_base_tcp_goal, safety.limits, speed_m_s,
                                 label="move_linear")
