@@ -53,6 +53,13 @@ from perception.types import (Detector, GraspCandidate, Instance, PerceptionPara
 log = logging.getLogger("cell")
 
 
+# The held object, for the overlapped capture: a sphere around the TCP as far as its seen
+# points reach plus this, for its unseen side and for sliding or swinging in the jaws
+# (MuJoCo, System I scenario 4 seed 0: the 200 mm can, 0.10 m reach, showed at the edge of
+# the pick area in the carry's frame with no margin).
+HELD_MARGIN_M = 0.04
+
+
 def tool_down_pose(xyz: np.ndarray, yaw_rad: float) -> np.ndarray:
     """T_base_tcp with the tool z axis pointing down and jaws closing along Rz(yaw)·x."""
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
@@ -607,11 +614,11 @@ class CellController:
         return measured_s if fixed is None else fixed
 
     # ------------------------------------------------------------ overlapped capture
-    def _start_prefetch(self, carry: JointTrajectory) -> None:
+    def _start_prefetch(self, carry: JointTrajectory, held_radius_m: float) -> None:
         if not self.cfg.system.cell.overlap_capture or self.stop_requested:
             return
         self._prefetch = Prefetch(self.dev.arm, self.dev.camera, self.dev.model, self.view,
-                                  carry, self.held_radius_m, self._perceive, self.dev.sim,
+                                  carry, held_radius_m, self._perceive, self.dev.sim,
                                   capture_time_s=self.cfg.camera.capture_time_s,
                                   timeout_s=self.cfg.system.cell.move_timeout_s,
                                   perception_time_s=self.cfg.system.sim.perception_time_s).start()
@@ -730,7 +737,7 @@ class CellController:
                                   "checks": grasp.checks}
                 self._note_refused(refused)
                 pts = self.cloud.p_base[next(i for i in ranked if i.instance_id == inst_id).point_idx]
-                self.held_radius_m = float(np.max(np.linalg.norm(
+                self.held_radius_m = HELD_MARGIN_M + float(np.max(np.linalg.norm(
                     pts - grasp.T_base_tcp[:3, 3], axis=1), initial=0.0))
                 self._spend(self._compute_s("planning", self.rec.planning_ms / 1e3))
                 return "selected"
@@ -809,7 +816,7 @@ class CellController:
         T_place = tool_down_pose(np.asarray(place.xyz, dtype=float), place.yaw_rad)
         q_place = self._ik(T_place, self.dev.arm.get_joint_positions())
         carry = self._joint_move(q_place, "to_place")
-        self._start_prefetch(carry)
+        self._start_prefetch(carry, self.held_radius_m)
         self._execute([carry])
         lost = self.dev.gripper.width_m() < self.cfg.gripper.min_width_m
         self.dev.gripper.open(timeout_s=5.0)
@@ -832,5 +839,8 @@ class CellController:
         if self.rec.outcome == "placed" and self._skip_home():
             return "retreated"  # the next frame is taken: from the bin to the next object
         self._drop_prefetch(keep_failure=True)
-        self._execute([self._joint_move(self.dev.model.spec.home_rad, "home")])
+        home = self._joint_move(self.dev.model.spec.home_rad, "home")
+        if self._prefetch is None:  # after a miss or a drop: capture on the way home
+            self._start_prefetch(home, held_radius_m=0.0)
+        self._execute([home])
         return "retreated"

@@ -358,12 +358,18 @@ def depth_bounds(du: np.ndarray, dv: np.ndarray, z_desc: np.ndarray, labels: np.
     return bounds, blockers
 
 
-def hidden_support(p_t: np.ndarray, table: TablePlane, min_gap_m: float) -> float:
+def hidden_support(p_t: np.ndarray, table: TablePlane, min_gap_m: float,
+                   pad_depth_m: float) -> float:
     """A bound on the tips for a target that does not visibly reach the table: when its
     lowest visible points (2nd percentile) lie more than `min_gap_m` above the table, it
-    rests on something the camera cannot see (an object overhanging a smaller one hides
-    it: a box on a soap bar, a bowl on a can), so the tips stay at that lowest visible
-    height; −inf otherwise (the table bound applies). `_judge` drops it where it would
+    may rest on something the camera cannot see (an object overhanging a smaller one hides
+    it: a box on a soap bar, a bowl on a can), so the pads' middle stays at or above that
+    lowest visible height (tips half a pad lower); −inf otherwise (the table bound
+    applies). Half a pad, not the tips at that height: a lying can's lowest seen points
+    are its equator (the silhouette), and pads that end there hold only its upper half,
+    which squeezes it out of the jaws (MuJoCo, System I scenario 4 seed 0: two slips of
+    the centred can); a support hidden under the target is narrower than it, so pads
+    outside the target's outline pass beside it. `_judge` drops it where it would
     leave the pads too little of the target: from one view above, a box whose sides the
     camera does not see looks the same as one overhanging a hidden support, and the
     former is the commoner. Effect (seeds 0–4, scenarios 3, 5, 6, hard bound vs none):
@@ -373,7 +379,7 @@ def hidden_support(p_t: np.ndarray, table: TablePlane, min_gap_m: float) -> floa
     low = float(np.percentile(h, 2.0))
     if low <= min_gap_m:
         return -np.inf
-    return float(np.percentile(p_t[:, 2], 2.0))
+    return float(np.percentile(p_t[:, 2], 2.0)) - 0.5 * pad_depth_m
 
 
 def slab_contacts(du_t: np.ndarray, dv_t: np.ndarray, z_t: np.ndarray, tip_z: np.ndarray,
@@ -576,7 +582,7 @@ def _local(q: np.ndarray, lab: np.ndarray, is_t: np.ndarray, centre: np.ndarray,
     cos_all = (normals[:, :2] @ e_u.T).T  # (J, Mt)
     Ut, Vt, Zt, COS, _ = _rows_of(sel[:, t_idx], u_pts[:, t_idx], v_pts[:, t_idx], p_t[:, 2],
                                   cos_all, np.ones(len(t_idx), dtype=bool))
-    hidden = hidden_support(p_t, table, P.grasp_hidden_support_m)
+    hidden = hidden_support(p_t, table, P.grasp_hidden_support_m, g.finger_depth_m)
     return _Local(yaws, eq4, e_u, e_v, centre, U, V, Z, L, T, Ut, Vt, Zt, COS, hidden), cands
 
 

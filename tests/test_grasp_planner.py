@@ -214,14 +214,15 @@ def test_a_box_seen_only_from_above_is_antipodal():
 
 def test_an_object_that_does_not_visibly_reach_the_table_is_held_above_its_lowest_point():
     """A 60 x 60 x 25 mm box resting on a 30 mm cube that it hides completely: seen from
-    above it floats 30 mm over the table. The tips stay at its lowest visible points, so
-    the hidden cube is not between the jaws; an object whose sides reach down to the
-    table is held with the whole pad on it."""
+    above it floats 30 mm over the table. The pads' middle stays at its lowest visible
+    points (tips half a pad lower: a lying can is held across its equator), so the pads
+    hold the box's whole seen height and pass beside the smaller hidden cube; an object
+    whose sides reach down to the table is held with the whole pad on it."""
     floating = box(0.06, 0.06, 0.025, z0=0.03)
     scene, (t,) = scene_of(floating)
     best = plan(scene, [t]).choices[0]
-    assert best.checks["tip_z_m"] >= 0.03 - 1e-9
-    assert best.checks["depth_set_by"] == "hidden support"
+    pad = GRIPPER.finger_depth_m
+    assert 0.03 - pad / 2 - 1e-9 <= best.checks["tip_z_m"] < 0.03 - pad / 4
     scene, (t,) = scene_of(box(0.06, 0.06, 0.055))
     checks = plan(scene, [t]).choices[0].checks
     assert checks["depth_set_by"] == "pad overlap" and checks["tip_z_m"] < 0.015
