@@ -672,7 +672,7 @@ class CellController:
                 finger_depth_m=g.finger_depth_m, finger_width_m=g.finger_width_m,
                 finger_thickness_m=g.finger_thickness_m, finger_length_m=g.finger_length_m,
                 palm_width_m=g.palm_width_m, palm_thickness_m=g.palm_thickness_m,
-                clearance_m=g.collision_clearance_m)
+                clearance_m=g.collision_clearance_m, preshape=self.dev.gripper.can_preshape)
             self._planner_cfg = (params, geometry)
         return self._planner_cfg
 
@@ -778,8 +778,18 @@ class CellController:
         descend = self._linear_move(q_pre, T_grasp, "descend")
         return [transit, descend]
 
+    def _open_for_grasp(self) -> None:
+        """Open fully, or to a rim grasp's pre-shape width: its pads pass either side of
+        the wall (opened fully after a miss, the pad in the hollow would run into the far
+        side of a ring)."""
+        width = self.grasp.preshape_width_m
+        if width is None:
+            self.dev.gripper.open(timeout_s=5.0)
+        else:
+            self.dev.gripper.preshape(width, timeout_s=5.0)
+
     def _approach(self) -> str:
-        self.dev.gripper.open(timeout_s=5.0)
+        self._open_for_grasp()
         self._execute(self.approach_plan)
         return "approached"
 
@@ -792,7 +802,7 @@ class CellController:
         reason = getattr(self.dev.gripper, "last_reason", "") or "gripper closed on nothing"
         self.rec.outcome, self.rec.reason = "missed", reason
         self._record_failure(self.grasp.center_base, reason)
-        self.dev.gripper.open(timeout_s=5.0)
+        self._open_for_grasp()
         return "missed"
 
     def _lift_pose(self) -> np.ndarray:

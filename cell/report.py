@@ -67,10 +67,13 @@ def top_view_png(path: Path, p_base: np.ndarray, instances, chosen_id: int | Non
         c = np.asarray(grasp.center_base)
         closing = np.array([np.cos(grasp.yaw_rad), np.sin(grasp.yaw_rad)])
         along = np.array([-closing[1], closing[0]])
-        half = grasp.width_m / 2 + 0.01
+        # the jaws about the TCP: a rim grasp's off the object's centre, at its pre-shape
+        tcp = np.asarray(grasp.T_base_tcp)[:2, 3]
+        preshape = grasp.preshape_width_m
+        half = grasp.width_m / 2 + 0.01 if preshape is None else preshape / 2
         for sgn in (-1, 1):
-            a = to_px(c[:2] + sgn * half * closing - 0.012 * along)
-            b = to_px(c[:2] + sgn * half * closing + 0.012 * along)
+            a = to_px(tcp + sgn * half * closing - 0.012 * along)
+            b = to_px(tcp + sgn * half * closing + 0.012 * along)
             draw.line([tuple(a), tuple(b)], fill=(255, 255, 255), width=4)
         u, v = to_px(c[:2])
         draw.ellipse([u - 4, v - 4, u + 4, v + 4], outline=(255, 255, 255), width=2)

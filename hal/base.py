@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import abc
 import enum
+import math
 import threading
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from hal.errors import DeviceFault, NotConnected, SafetyViolation
+from hal.errors import DeviceFault, NotConnected, PreshapeUnsupported, SafetyViolation
 from motion.safety import SafetyLimits
 from motion.types import JointTrajectory
 
@@ -272,6 +273,32 @@ class Gripper(Device):
 
     @abc.abstractmethod
     def open(self, timeout_s: float = 3.0) -> None: ...
+
+    @property
+    def can_preshape(self) -> bool:
+        """The jaws can be sent to a given opening (`preshape`); a binary gripper (a valve,
+        open or shut) cannot."""
+        return False
+
+    def preshape(self, width_m: float, timeout_s: float = 3.0) -> None:
+        """Move the jaws to an opening of `width_m` and stop there (blocking), e.g. before
+        a rim grasp, whose pads pass either side of a wall narrower than the full
+        opening. Raises ValueError unless 0 < width_m <= max_opening_m, and
+        PreshapeUnsupported (nothing moves) where `can_preshape` is False."""
+        self._require_connected()
+        if not self.can_preshape:
+            raise PreshapeUnsupported(f"{type(self).__name__} cannot pre-shape its jaws "
+                                      f"(it only opens and closes fully)")
+        width_m = float(width_m)
+        if not (math.isfinite(width_m) and 0.0 < width_m <= self.max_opening_m):
+            raise ValueError(f"pre-shape width must be in (0, {self.max_opening_m:.4f}] m, "
+                             f"got {width_m!r}")
+        self._preshape(width_m, timeout_s)
+
+    def _preshape(self, width_m: float, timeout_s: float) -> None:
+        """The driver's move to `width_m` (validated); every driver whose can_preshape is
+        True implements it."""
+        raise NotImplementedError
 
     @abc.abstractmethod
     def close_jaws(self, timeout_s: float = 3.0) -> GripResult:

@@ -31,6 +31,10 @@ class DeviceFault(DeviceError):
         self.code = code
 
 
+class PreshapeUnsupported(DeviceError):
+    """A gripper that only opens and closes fully was asked for a given opening."""
+
+
 class SafetyViolation(DeviceError):
     """A motion target was refused before anything was sent (workspace box or joint limits)."""
 

@@ -18,6 +18,13 @@ every candidate's frame together):
                         grasp_yaw_step_deg
     `candidate_offsets` jaws' centre at the middle of the instance's extent, offset along
                         and across the jaws (judged only at yaws whose centred grasp fails)
+    `rim_candidates`    rim ("pinch") grasps, for a gripper that can pre-shape and an
+                        instance with no feasible candidate above (too wide for the
+                        opening): jaws pre-shaped to a wall slab plus two clearances, the
+                        outer pad just outside either end of the extent, the inner one in
+                        the hollow (on a solid object it is refused as "pads hit the
+                        target"); the checks below with that opening, the pads on the
+                        wall's upper part, no centring
     `depth_bounds`      the lowest fingertip height each region allows: both pads' columns
                         swept from above (anything, the target too), the palm's swept
                         footprint, other objects between the jaws, the table; the deepest
@@ -54,12 +61,20 @@ objects cleared of 144 and grasp attempts, System I / System II; all stages: 139
   - two pad overlaps instead of one: ±1 attempt.
 (The ablations ran with an extra stage that joined unassigned points to the instance they
 touch; it changed nothing cleared and cost System II 2 attempts, and was removed.)
+Rim grasps (System II's 2F-85, MuJoCo twin, `cell eval grasping`, seeds 0–4, without →
+with): cleared 87.5 → 100 % in scenario 3 and 93.1 → 96.6 % in scenario 5 (the 80 mm
+bowls), 88 → 96 % in scenario 4 (the 84 mm rings), grasp success unchanged (100, 93.1 →
+93.3, 100 %). The geometric twin's rules are a straddling grasp's (the whole object
+across the jaws' line, its centroid near the TCP) and refuse every rim grasp: one or two
+extra misses per bowl or ring before its spot is given up (grasp success 82.6 → 65.5 %
+in scenario 3, cleared unchanged); `grasp_rim_slab_steps: 0` switches them off.
 
 Frames: base frame, metres, radians. A candidate at yaw ψ closes its jaws along
 e_u = (cos ψ, sin ψ, 0); e_v = (−sin ψ, cos ψ, 0) runs along the jaws; z is up. Its
 TCP (middle of the pads) sits at the pads' mid-height, tool z down (perception.grasp's
 convention: T_base_tcp = [Rz(ψ)·diag(1, −1, −1) | xyz]). The jaws are open to the
-gripper's full opening while the arm descends (the cell opens them fully first).
+gripper's full opening while the arm descends (the cell opens them fully first), except
+for rim grasps, which the cell pre-shapes to their `GraspCandidate.preshape_width_m`.
 
 This module imports no device, cell or simulator code.
 """
@@ -68,7 +83,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -106,6 +121,10 @@ EQ4_TIE_BONUS = 0.01  # eq. 4's own yaws win ties with the grid
 # 5 mm voxel cloud of a large box has ~1000; the yaw moves by < 0.5°).
 YAW_SAMPLE = 400
 MAX_CANDIDATES_REPORTED = 8  # feasible candidates per instance handed on (motion may fail)
+# A rim grasp's pads overlap the wall by at most this share of their depth: the pinch
+# holds the wall's upper part, above a hollow's floor and the near wall that the camera
+# may not see, and above where a bowl's wall flares inwards (less antipodal).
+RIM_DEPTH_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -115,7 +134,8 @@ class GripperGeometry:
     (tall, their inner faces at ±opening/2); their columns up to the approach height are
     swept while descending. Palm: `palm_width_m` (across) × `palm_thickness_m` (along),
     its underside `finger_length_m` above the fingertips, also swept. `clearance_m` is
-    kept between every box and anything else."""
+    kept between every box and anything else. `preshape`: the jaws can be sent to a given
+    opening before a grasp (hal.base.Gripper.can_preshape), which rim grasps need."""
 
     opening_m: float
     min_width_m: float
@@ -126,9 +146,10 @@ class GripperGeometry:
     palm_width_m: float
     palm_thickness_m: float
     clearance_m: float
+    preshape: bool = False
 
     def __post_init__(self) -> None:
-        values = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        values = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "preshape"}
         if not all(np.isfinite(v) and v >= 0 for v in values.values()):
             raise InvalidInput(f"gripper geometry must be finite and >= 0, got {values}")
         if not (self.opening_m > self.min_width_m and self.finger_depth_m > 0
@@ -171,6 +192,7 @@ class GraspSet:
     clearance: np.ndarray  # (C,) horizontal room around the pads
     reason: np.ndarray  # (C,) FEASIBLE or the first check it fails
     quality: np.ndarray  # (C,) in [0, 1], meaningful where feasible
+    preshape: np.ndarray  # (C,) a rim grasp's jaw opening while descending (NaN: fully open)
 
     def __len__(self) -> int:
         return len(self.yaw)
@@ -178,6 +200,10 @@ class GraspSet:
     @property
     def feasible(self) -> np.ndarray:
         return self.reason == FEASIBLE
+
+    @property
+    def rim(self) -> np.ndarray:
+        return np.isfinite(self.preshape)
 
     def T_base_tcp(self, i: int, finger_depth_m: float) -> np.ndarray:
         yaw = float(self.yaw[i])
@@ -271,11 +297,17 @@ def _yaw_gap(a: float | np.ndarray, b: float | np.ndarray) -> np.ndarray:
     return np.abs((np.asarray(a) - np.asarray(b) + np.pi / 2) % np.pi - np.pi / 2)
 
 
-def _robust_mid(values: np.ndarray) -> np.ndarray:
-    """Middle of the EXTENT_PERCENTILE..(100 − it) range along the last axis (on at most
-    YAW_SAMPLE values of each row)."""
+def _robust_range(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The EXTENT_PERCENTILE..(100 − it) range along the last axis (on at most YAW_SAMPLE
+    values of each row)."""
     values = values[..., ::math.ceil(values.shape[-1] / YAW_SAMPLE)]
     lo, hi = np.percentile(values, [EXTENT_PERCENTILE, 100.0 - EXTENT_PERCENTILE], axis=-1)
+    return lo, hi
+
+
+def _robust_mid(values: np.ndarray) -> np.ndarray:
+    """Middle of `_robust_range`."""
+    lo, hi = _robust_range(values)
     return 0.5 * (lo + hi)
 
 
@@ -300,6 +332,39 @@ def candidate_offsets(u_t: np.ndarray, v_t: np.ndarray, gripper: GripperGeometry
     j, a, b = j.ravel(), a.ravel(), b.ravel()
     return (j, np.stack([mid_u[j] + a, mid_v[j] + b], axis=1), np.stack([a, b], axis=1),
             np.stack([mid_u, mid_v], axis=1))
+
+
+def rim_widths(gripper: GripperGeometry, params: PerceptionParams) -> np.ndarray:
+    """The rim grasps' pre-shape widths: each wall slab plus two clearances, those below
+    the opening and above min_width_m."""
+    P = params
+    widths = 2.0 * gripper.clearance_m + np.linspace(P.grasp_rim_min_slab_m,
+                                                     P.grasp_rim_max_slab_m,
+                                                     P.grasp_rim_slab_steps)
+    return widths[(widths < gripper.opening_m) & (widths > gripper.min_width_m)]
+
+
+def rim_candidates(u_t: np.ndarray, v_t: np.ndarray, gripper: GripperGeometry,
+                   params: PerceptionParams) -> tuple[np.ndarray, ...]:
+    """Per yaw (rows of u_t, v_t), rim ("pinch") grasps at both ends of the instance's
+    extent across the jaws: the jaws pre-shaped to each wall slab (grasp_rim_min_slab_m
+    .. grasp_rim_max_slab_m in grasp_rim_slab_steps) plus two clearances, the outer pad's
+    inner face a clearance plus k · grasp_offset_step_m (k = 0 .. 2 · grasp_across_steps:
+    the extent is a percentile) outside the extent, the inner pad that pre-shape width
+    further in; along the jaws at the extent's middle, where a round wall runs square to
+    the closing. Returns, as `candidate_offsets`, the yaw index, the positions, the offsets
+    from the extent middle and the middles, then each candidate's pre-shape width (C,)
+    (`rim_widths`)."""
+    P, c = params, gripper.clearance_m
+    widths = rim_widths(gripper, params)
+    out = P.grasp_offset_step_m * np.arange(2 * P.grasp_across_steps + 1)
+    lo, hi = _robust_range(u_t)
+    mid = np.stack([0.5 * (lo + hi), _robust_mid(v_t)], axis=1)
+    j, side, k, w = (a.ravel() for a in np.meshgrid(np.arange(len(lo)), (-1.0, 1.0), out,
+                                                     widths, indexing="ij"))
+    across = np.where(side > 0, hi[j], lo[j]) + side * (c + k - 0.5 * w)
+    pos = np.stack([across, mid[j, 1]], axis=1)
+    return j, pos, pos - mid[j], mid, w
 
 
 # ---------------------------------------------------------------- checks
@@ -557,11 +622,12 @@ class _Local:
 
 
 def _local(q: np.ndarray, lab: np.ndarray, is_t: np.ndarray, centre: np.ndarray,
-           table: TablePlane, gripper: GripperGeometry, params: PerceptionParams
-           ) -> tuple[_Local, tuple[np.ndarray, ...]]:
-    """Yaws and offsets of the candidates, every obstacle point in every yaw's frame, and
-    per yaw only the points some candidate of that yaw can reach (gripper boxes, offsets,
-    the clearance looked at)."""
+           table: TablePlane, gripper: GripperGeometry, params: PerceptionParams,
+           rim: bool = False) -> tuple[_Local, tuple[np.ndarray, ...]]:
+    """Yaws and positions of the candidates (`candidate_offsets`, or `rim_candidates`
+    with `rim`), every obstacle point in every yaw's frame, and per yaw only the points
+    some candidate of that yaw can reach (gripper boxes, offsets, the clearance looked
+    at)."""
     g, P = gripper, params
     t_idx = np.flatnonzero(is_t)
     p_t = q[t_idx]
@@ -570,7 +636,8 @@ def _local(q: np.ndarray, lab: np.ndarray, is_t: np.ndarray, centre: np.ndarray,
     e_v = np.stack([-np.sin(yaws), np.cos(yaws)], axis=1)
     rel = q[:, :2] - centre
     u_pts, v_pts = e_u @ rel.T, e_v @ rel.T  # (J, M)
-    cands = candidate_offsets(u_pts[:, t_idx], v_pts[:, t_idx], g, P)
+    cands = (rim_candidates if rim else candidate_offsets)(u_pts[:, t_idx], v_pts[:, t_idx],
+                                                           g, P)
     offset, mid = cands[2], cands[3]
     reach_u = (max(0.5 * g.opening_m + g.finger_thickness_m, 0.5 * g.palm_width_m)
                + g.clearance_m + CLEARANCE_REF_M + np.abs(offset[:, 0]).max())
@@ -588,10 +655,15 @@ def _local(q: np.ndarray, lab: np.ndarray, is_t: np.ndarray, centre: np.ndarray,
 
 def _judge(loc: _Local, j: np.ndarray, pos: np.ndarray, offset: np.ndarray, instance_id: int,
            table: TablePlane, gripper: GripperGeometry, params: PerceptionParams,
-           failed: Sequence[FailedGrasp]) -> GraspSet:
+           failed: Sequence[FailedGrasp], preshape_m: float | None = None) -> GraspSet:
     """Judge and score the candidates (yaw index `j`, position `pos` and `offset` across /
-    along the jaws): the cascade of `plan_instance`."""
-    g, P = gripper, params
+    along the jaws): the cascade of `plan_instance`. With `preshape_m`, rim grasps: the
+    jaws opened only to it for every check (pad columns, palm, between, table, width,
+    antipodal), the pads at most RIM_DEPTH_SHARE of their depth on the wall, and no
+    centring check (a pinch is off the object's centre by design; both sides of the wall
+    must still be held, antipodally)."""
+    rim = preshape_m is not None
+    g, P = (replace(gripper, opening_m=preshape_m) if rim else gripper), params
     yaw = loc.yaws[j]
     xy = loc.centre + pos[:, :1] * loc.e_u[j] + pos[:, 1:] * loc.e_v[j]
     du, dv = loc.U[j] - pos[:, :1], loc.V[j] - pos[:, 1:]
@@ -612,6 +684,8 @@ def _judge(loc: _Local, j: np.ndarray, pos: np.ndarray, offset: np.ndarray, inst
     blockers = np.column_stack([blockers, np.full(len(bounds), -2)])
     lower = bounds.max(axis=1)
     fractions = np.linspace(1.0, 1.0 / P.grasp_depth_steps, P.grasp_depth_steps)
+    if rim:
+        fractions = RIM_DEPTH_SHARE * fractions
     rows = np.repeat(np.arange(len(yaw)), len(fractions))
     preferred = top[rows] - g.clearance_m - np.tile(fractions, len(yaw)) * g.finger_depth_m
     tip = np.maximum(lower[rows], preferred)
@@ -643,8 +717,12 @@ def _judge(loc: _Local, j: np.ndarray, pos: np.ndarray, offset: np.ndarray, inst
     band = CONTACT_BAND_M
     sides = np.minimum((slab & (du_t[rows[a]] <= lo[:, None] + band)).sum(axis=1),
                        (slab & (du_t[rows[a]] >= hi[:, None] - band)).sum(axis=1))
-    centred = np.abs(offset[rows[a], 0]) <= P.grasp_centre_tol * np.maximum(w_a, 1e-9) + 1e-9
-    for code, bad in ((OFF_CENTRE, ~centred), (ONE_SIDED, (sides == 0) | (hi - lo <= band)),
+    centred = rim | (np.abs(offset[rows[a], 0])
+                     <= P.grasp_centre_tol * np.maximum(w_a, 1e-9) + 1e-9)
+    # A rim grasp closes on a wall, which may be thinner than the contact band (a cup's
+    # 4 mm): its two faces are the two sides.
+    one_sided = (sides == 0) | ((hi - lo <= band) & (not rim))
+    for code, bad in ((OFF_CENTRE, ~centred), (ONE_SIDED, one_sided),
                       (TOO_NARROW, w_a < g.min_width_m),
                       (TOO_WIDE, w_a > g.opening_m - P.grasp_width_margin_m)):
         reason[a[bad]] = code  # lowest priority first: later ones overwrite
@@ -666,7 +744,7 @@ def _judge(loc: _Local, j: np.ndarray, pos: np.ndarray, offset: np.ndarray, inst
                                       width[f], g, P)
     return GraspSet(instance_id, yaw[rows], loc.eq4[j[rows]], offset[rows], xy[rows], tip,
                     top[rows], binding, blocker, width, contact, angles, clearance, reason,
-                    quality)
+                    quality, np.full(n, preshape_m if rim else np.nan))
 
 
 def _concat(a: GraspSet, b: GraspSet) -> GraspSet:
@@ -686,7 +764,9 @@ def plan_instance(scene: SceneCloud, obstacles: np.ndarray, inst: Instance, tabl
     The jaws centred on the instance's extent come first; the offsets are judged only at
     the yaws where no centred candidate is feasible (they exist to get round something
     there). Effect: ~5x fewer candidates judged in a typical scene, same choices in all
-    but the offsets' clearance gains."""
+    but the offsets' clearance gains. Rim grasps (`rim_candidates`, one `_judge` per
+    pre-shape width) come last, only for a gripper that can pre-shape and only when no
+    straddling candidate is feasible (an object too wide for the opening)."""
     g, P = gripper, params
     labels_all = scene.label[obstacles]
     p_obs = scene.p_base[obstacles]
@@ -697,20 +777,31 @@ def plan_instance(scene: SceneCloud, obstacles: np.ndarray, inst: Instance, tabl
     centre = p_t[:, :2].mean(axis=0)
     radius = float(np.max(np.hypot(*(p_t[:, :2] - centre).T)))
     max_off = math.hypot(P.grasp_across_steps, P.grasp_along_steps) * P.grasp_offset_step_m
+    widths = rim_widths(g, P) if g.preshape else np.zeros(0)
+    if len(widths):  # a rim grasp's outer pad stands up to this far beyond the extent
+        max_off = max(max_off, g.clearance_m + 2 * P.grasp_across_steps * P.grasp_offset_step_m)
     near = np.hypot(*(p_obs[:, :2] - centre).T) <= radius + g.reach_m + max_off + CLEARANCE_REF_M
     order = np.argsort(-p_obs[near, 2], kind="stable")
     q = p_obs[near][order]  # local obstacles, z descending
     lab = labels_all[near][order]
-    loc, (j, pos, offset, _) = _local(q, lab, lab == inst.instance_id, centre, table, g, P)
+    is_t = lab == inst.instance_id
+    loc, (j, pos, offset, _) = _local(q, lab, is_t, centre, table, g, P)
     centred = np.all(offset == 0.0, axis=1)
-    first = _judge(loc, j[centred], pos[centred], offset[centred], inst.instance_id, table, g,
-                   P, failed)
-    done = np.unique(np.round(first.yaw[first.feasible], 9))
+    grasps = _judge(loc, j[centred], pos[centred], offset[centred], inst.instance_id, table, g,
+                    P, failed)
+    done = np.unique(np.round(grasps.yaw[grasps.feasible], 9))
     retry = ~centred & ~np.isin(np.round(loc.yaws[j], 9), done)
-    if not np.any(retry):
-        return first
-    return _concat(first, _judge(loc, j[retry], pos[retry], offset[retry], inst.instance_id,
-                                 table, g, P, failed))
+    if np.any(retry):
+        grasps = _concat(grasps, _judge(loc, j[retry], pos[retry], offset[retry],
+                                        inst.instance_id, table, g, P, failed))
+    if not len(widths) or np.any(grasps.feasible):
+        return grasps
+    loc, (j, pos, offset, _, preshape) = _local(q, lab, is_t, centre, table, g, P, rim=True)
+    for width in widths:
+        m = preshape == width
+        grasps = _concat(grasps, _judge(loc, j[m], pos[m], offset[m], inst.instance_id, table,
+                                        g, P, failed, preshape_m=float(width)))
+    return grasps
 
 
 def _label_name(label: int, target: int) -> str:
@@ -720,9 +811,9 @@ def _label_name(label: int, target: int) -> str:
 
 
 def reason_text(grasps: GraspSet, i: int) -> str:
-    """Why candidate `i` is refused, in words."""
+    """Why candidate `i` is refused, in words (rim grasps say so)."""
     code, who = int(grasps.reason[i]), _label_name(int(grasps.blocker[i]), grasps.instance_id)
-    return {
+    return ("rim grasp: " if grasps.rim[i] else "") + {
         EXCLUDED: "tried before at this place and yaw, and failed",
         PADS: f"pads hit {who}" if grasps.blocker[i] != -2 else "no grasp depth left",
         PALM: f"palm hits {who}",
@@ -741,7 +832,7 @@ def summarise(grasps: GraspSet) -> tuple[str, dict[str, int]]:
     """Per-reason candidate counts and, when nothing is feasible, one line naming the
     commonest reasons, each with the number of yaws it rules out entirely."""
     keys = np.stack([grasps.reason, np.where(np.isin(grasps.reason, (PADS, PALM, BETWEEN)),
-                                             grasps.blocker, -3)], axis=1)
+                                             grasps.blocker, -3), grasps.rim], axis=1)
     uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
     inverse = inverse.ravel()
     names = [reason_text(grasps, int(i)) for i in first]
@@ -781,15 +872,19 @@ def candidate_of(grasps: GraspSet, i: int, inst: Instance, gripper: GripperGeome
         "tip_z_m": round(float(grasps.tip_z[i]), 4),
         "depth_set_by": BOUND_NAMES[grasps.bound[i]] if grasps.bound[i] >= 0 else "pad overlap",
         "yaw_family": "eq4" if grasps.eq4[i] else f"grid {params.grasp_yaw_step_deg:g} deg",
+        "grasp": "rim" if grasps.rim[i] else "straddle",
         "feasible_candidates": int(np.count_nonzero(grasps.feasible)),
         "candidates": len(grasps),
     }
+    preshape = float(grasps.preshape[i]) if grasps.rim[i] else None
+    if preshape is not None:
+        checks["preshape_m"] = round(preshape, 4)
     return GraspCandidate(instance_id=inst.instance_id,
                           T_base_tcp=grasps.T_base_tcp(i, gripper.finger_depth_m),
                           yaw_rad=float(grasps.yaw[i]), width_m=float(grasps.width[i]),
                           center_base=np.asarray(inst.center_base, dtype=float).copy(),
                           top_z_m=float(grasps.top_z[i]), quality=float(grasps.quality[i]),
-                          checks=checks)
+                          checks=checks, preshape_width_m=preshape)
 
 
 def plan_grasps(scene: SceneCloud, instances: Sequence[Instance], table: TablePlane,
@@ -813,6 +908,9 @@ def plan_grasps(scene: SceneCloud, instances: Sequence[Instance], table: TablePl
     if params.grasp_depth_steps < 1 or not params.grasp_friction_deg > 0:
         raise InvalidInput(f"grasp_depth_steps must be >= 1 and grasp_friction_deg > 0, got "
                            f"{params.grasp_depth_steps} and {params.grasp_friction_deg}")
+    if not params.grasp_rim_min_slab_m <= params.grasp_rim_max_slab_m:
+        raise InvalidInput(f"grasp_rim_min_slab_m must not exceed grasp_rim_max_slab_m, got "
+                           f"{params.grasp_rim_min_slab_m} and {params.grasp_rim_max_slab_m}")
     if stop_at_first is None:
         stop_at_first = selection == "sc_order"
     t0 = time.perf_counter()

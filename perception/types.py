@@ -168,6 +168,13 @@ class PerceptionParams:
     # A grasp that failed is not tried again within this distance and yaw.
     grasp_retry_radius_m: float = 0.01
     grasp_retry_deg: float = 10.0
+    # Rim ("pinch") grasps, for a gripper that can pre-shape its jaws and only for an
+    # instance with no feasible straddling grasp: the jaws opened to a wall slab plus two
+    # clearances, one pad just outside the instance, the other in its hollow. Slabs from
+    # grasp_rim_min_slab_m to grasp_rim_max_slab_m in grasp_rim_slab_steps (0: none).
+    grasp_rim_min_slab_m: float = 0.015
+    grasp_rim_max_slab_m: float = 0.035
+    grasp_rim_slab_steps: int = 3
 
 
 @dataclass
@@ -180,6 +187,8 @@ class GraspCandidate:
     top_z_m: float  # highest point of the instance
     quality: float = float("nan")  # grasp planner's score in [0, 1] (nan: not planned)
     checks: dict = field(default_factory=dict)  # the planner's checks, for the cycle record
+    # A rim grasp's jaw opening while the arm descends (None: fully open)
+    preshape_width_m: float | None = None
 
 
 @dataclass(frozen=True)

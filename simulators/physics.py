@@ -19,8 +19,9 @@ The MuJoCo scene mirrors the twins' World:
     a weld (soft: a finger landing on an object holds the hand up instead of crushing it).
     The fingers slide on the palm, coupled by a joint equality, driven by one position
     actuator on their summed travel whose force is limited to the gripper's grip force
-    (`GripperSpec.grip_force_n`); closing and opening ramp its target over close_time_s
-    (the full stroke), as a real gripper's speed setting.
+    (`GripperSpec.grip_force_n`); closing, opening and pre-shaping (to a given opening,
+    before a rim grasp) ramp its target at the full stroke per close_time_s, as a real
+    gripper's speed setting.
 
 Timestep 2 ms, implicitfast integrator, elliptic friction cones (impratio 10), Newton
 solver, sleeping islands (objects at rest drop out of the pipeline until something touches
@@ -377,6 +378,7 @@ class MujocoPhysics:
         self._actuator = m.actuator("jaws").id
         self._jaw_ctrl = -PRESS_M
         self._jaw_goal = -PRESS_M
+        self._closing = False  # the jaws were last commanded to close (else to open)
         # The target sweeps the stroke and the press beyond it in close_time_s: the pads,
         # a few mm behind it, are shut (or fully open) within close_time_s.
         self._jaw_rate = (g.max_opening_m + PRESS_M) / g.close_time_s
@@ -662,12 +664,12 @@ class MujocoPhysics:
 
     # ------------------------------------------------------------ watching (every chunk)
     def _watch(self, dt_s: float) -> None:
-        if self._jaw_goal < 0 and self.held_obj_id is None:  # open: approaching
+        if not self._closing and self.held_obj_id is None:  # open: approaching
             left, right, palm = self._touching()
             for oid in sorted(left | right | palm):
                 if oid not in self._approach_hits:
                     self._approach_hits.append(oid)
-        if self.held_obj_id is not None and self._jaw_goal > 0:  # held, jaws closed on it
+        if self.held_obj_id is not None and self._closing:  # held, jaws closed on it
             left, right, _ = self._touching()
             # Still held while both fingers press on the held objects (one, or a few
             # squeezed together); a slip shows as a finger losing its contact.
@@ -730,18 +732,26 @@ class MujocoPhysics:
         return np.array(self.model.body_ipos[b.body_id])
 
     # ------------------------------------------------------------ gripper commands
-    def command_jaws(self, close: bool) -> None:
-        """Start closing (or opening): the jaw target ramps over the stroke at its speed."""
+    def command_jaws(self, close: bool, opening_m: float | None = None) -> None:
+        """Start closing, or opening to `opening_m` (None: fully, pressing on the stop; a
+        pre-shape's opening, which may be narrower than now: the servo holds it): the jaw
+        target ramps over the stroke at its speed."""
+        o = self.gripper.max_opening_m
         travel = float(self.data.ten_length[self._tendon])  # the ramp starts where the pads are
+        self._closing = close
         if close:
-            self._jaw_ctrl = max(self._jaw_ctrl, min(travel, self.gripper.max_opening_m))
-            self._jaw_goal = self.gripper.max_opening_m + PRESS_M
+            self._jaw_ctrl = max(self._jaw_ctrl, min(travel, o))
+            self._jaw_goal = o + PRESS_M
             self._attempt = AttemptStats(None, "")
             self.attempts.append(self._attempt)
-        else:
+            return
+        if opening_m is None:
             self._jaw_ctrl = min(self._jaw_ctrl, max(travel, 0.0))
             self._jaw_goal = -PRESS_M
-            self._approach_hits = []  # a new approach: forget what the fingers hit before
+        else:
+            self._jaw_ctrl = min(max(travel, 0.0), o)
+            self._jaw_goal = o - opening_m
+        self._approach_hits = []  # a new approach: forget what the fingers hit before
 
     def grasp_verdict(self) -> tuple[int | None, float, str]:
         """After closing: (caught object or None, jaw opening, reason). Caught: the pads

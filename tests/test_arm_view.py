@@ -159,7 +159,7 @@ def test_the_camera_twin_renders_the_arm_where_it_is(system):
 @pytest.mark.parametrize("config", ["system1.yaml", "system2.yaml"])
 def test_overlapped_capture_never_sees_the_arm(config, tmp_path):
     cfg = with_cell(load_system(CONFIGS / config), overlap_capture=True)
-    devices = build_devices(cfg, sim=True, scenario=3, seed=0, speed_factor=math.inf)
+    devices = build_devices(cfg, sim=True, scenario=1, seed=0, speed_factor=math.inf)
     cam = devices.camera
     seen: list[int] = []
     capture = cam.capture_with_labels
@@ -170,7 +170,7 @@ def test_overlapped_capture_never_sees_the_arm(config, tmp_path):
         return frame, labels
 
     cam.capture_with_labels = watched
-    report = run_cell(cfg, devices, RunOptions(sim=True, scenario=3, seed=0, max_cycles=4,
+    report = run_cell(cfg, devices, RunOptions(sim=True, scenario=1, seed=0, max_cycles=4,
                                                speed_factor=math.inf), tmp_path)
     records = [json.loads(line) for line in (tmp_path / "cycles.jsonl").read_text().splitlines()]
     overlapped = [r for r in records if r["overlapped"]]

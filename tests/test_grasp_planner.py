@@ -247,6 +247,79 @@ def test_width_beyond_the_opening_is_refused():
     assert rej["instance"] == 0 and "the target itself" in rej["reason"]
 
 
+# ---------------------------------------------------------------- rim grasps
+def cup(radius: float, height: float, wall: float, floor: float) -> np.ndarray:
+    """Voxel-pitch points of an open-topped cup standing on the table, as a camera above
+    sees it: the outer wall, the rim, the inner wall and the floor."""
+    def ring(r: float, z: np.ndarray) -> np.ndarray:
+        a = np.linspace(0.0, 2 * np.pi, max(int(2 * np.pi * r / PITCH), 8), endpoint=False)
+        ga, gz = np.meshgrid(a, z)
+        return np.stack([r * np.cos(ga.ravel()), r * np.sin(ga.ravel()), gz.ravel()], axis=1)
+
+    floor_r = np.arange(0.0, radius - wall, PITCH)
+    return np.concatenate([ring(radius, _grid(0.0, height)), ring(radius - wall / 2, [height]),
+                           ring(radius - wall, _grid(floor, height))]
+                          + [ring(r, [floor]) if r > 0 else [[0.0, 0.0, floor]] for r in floor_r])
+
+
+def _pad_spans(c, gripper: GripperGeometry, centre_xy) -> list[tuple[float, float]]:
+    """Both pads' extent across the jaws, as distances from `centre_xy`, of a candidate
+    pre-shaped to c.preshape_width_m."""
+    e_u = np.array([math.cos(c.yaw_rad), math.sin(c.yaw_rad)])
+    u = float((c.T_base_tcp[:2, 3] - centre_xy) @ e_u)
+    half, th = c.preshape_width_m / 2, gripper.finger_thickness_m
+    return [(u + half, u + half + th), (u - half - th, u - half)]
+
+
+def test_a_bowl_too_wide_for_the_opening_is_pinched_at_its_rim():
+    """A 100 mm bowl (4 mm wall, 40 mm high) does not fit the 95 mm opening: every
+    straddling grasp puts a pad on it. A gripper that can pre-shape its jaws pinches the
+    wall instead: opened only to a wall slab plus clearances, one pad in the hollow (its
+    column free down to above the floor), one just outside, the wall held on both sides."""
+    from dataclasses import replace
+
+    radius, wall, floor = 0.05, 0.004, 0.004
+    scene, (t,) = scene_of(cup(radius, 0.04, wall, floor))
+    assert plan(scene, [t]).choices == []  # fully open, nothing fits
+    result = plan_grasps(scene, [t], TABLE, replace(GRIPPER, preshape=True), PARAMS)
+    best = result.choices[0]
+    assert best.checks["grasp"] == "rim" and best.checks["preshape_m"] == best.preshape_width_m
+    assert GRIPPER.min_width_m < best.width_m < best.preshape_width_m < GRIPPER.opening_m
+    inner, outer = sorted(_pad_spans(best, GRIPPER, np.zeros(2)), key=lambda s: abs(sum(s)))
+    assert max(abs(inner[0]), abs(inner[1])) < radius - wall - GRIPPER.clearance_m  # in the hollow
+    assert min(abs(outer[0]), abs(outer[1])) > radius  # outside the wall
+    assert best.checks["tip_z_m"] > floor + GRIPPER.clearance_m
+    assert best.checks["contact_depth_m"] >= PARAMS.grasp_min_contact_m
+    assert max(best.checks["antipodal_deg"]) <= PARAMS.grasp_friction_deg
+    assert all(c.preshape_width_m is not None for c in result.choices)
+    # without the capability, or with rim grasps switched off, it is refused as before
+    off = plan_grasps(scene, [t], TABLE, replace(GRIPPER, preshape=True),
+                      replace(PARAMS, grasp_rim_slab_steps=0))
+    assert off.choices == [] and not np.any(off.plans[0].grasps.rim)
+
+
+def test_a_solid_object_too_wide_for_the_opening_gets_no_rim_grasp():
+    """A 100 mm square plate has no hollow: every rim grasp's inner pad comes down on it."""
+    from dataclasses import replace
+
+    scene, (t,) = scene_of(box(0.1, 0.1, 0.02))
+    result = plan_grasps(scene, [t], TABLE, replace(GRIPPER, preshape=True), PARAMS)
+    assert result.choices == []
+    grasps = result.plans[0].grasps
+    assert np.any(grasps.rim) and np.all(grasps.reason[grasps.rim] == PADS)
+    assert "rim grasp: pads hit the target itself (too wide there)" in result.plans[0].families
+
+
+def test_rim_grasps_are_judged_only_where_no_straddling_grasp_is_feasible():
+    from dataclasses import replace
+
+    scene, (t,) = scene_of(box(0.025, 0.05, 0.03))
+    result = plan_grasps(scene, [t], TABLE, replace(GRIPPER, preshape=True), PARAMS)
+    assert not np.any(result.plans[0].grasps.rim)
+    assert result.choices[0].checks["grasp"] == "straddle"
+    assert result.choices[0].preshape_width_m is None
+
+
 # ---------------------------------------------------------------- retries, reasons, choice
 def test_a_failed_grasp_is_not_proposed_again():
     scene, (t,) = scene_of(box(0.025, 0.05, 0.03))

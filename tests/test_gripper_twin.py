@@ -203,6 +203,38 @@ def test_jaw_travel_honours_the_timeout():
     assert sim.sim_time_s - t_sim == pytest.approx(0.5)  # already open: answers at once
 
 
+def test_preshape_moves_the_jaws_to_a_width_over_the_stroke_between():
+    gripper, sim = make_gripper()
+    assert gripper.can_preshape
+    t0 = sim.sim_time_s
+    gripper.preshape(0.0425)
+    assert gripper.width_m() == 0.0425
+    assert sim.sim_time_s - t0 == pytest.approx(0.5 * SPEC.close_time_s)  # half the stroke
+    for bad in (0.0, -0.01, 0.0851, float("nan")):
+        with pytest.raises(ValueError, match="pre-shape width"):
+            gripper.preshape(bad)
+    assert gripper.width_m() == 0.0425  # refused: nothing moved
+    gripper.open()
+    assert sim.sim_time_s - t0 == pytest.approx(SPEC.close_time_s)
+
+
+def test_a_rim_pinch_is_refused_by_the_geometric_rules():
+    """The geometric rules take the whole object's extent across the jaws (and its
+    centroid) as a straddling grasp's: a bowl pinched at its rim, one pad in the hollow,
+    is 'too wide for the opening' here. Physics mode catches it (tests/test_physics.py)."""
+    from simulators.shapes import bowl
+
+    shape = bowl()
+    T = np.eye(4)
+    T[:3, 3] = [0.40, 0.0, 0.0]
+    gripper, sim = make_gripper(SimObject(1, "bowl", shape.seen, shape.mesh.vertices,
+                                          shape.mesh.triangles, T))
+    gripper.preshape(0.031)
+    sim.set_tcp(tcp_pose(0.40 + 0.043 - 0.031 / 2, 0.0, 0.032, 0.0))
+    assert not gripper.close_jaws().caught
+    assert gripper.last_reason == "object 1 is 0.080 m across the jaws, opening 0.031 m"
+
+
 def test_calls_before_connect_raise():
     world = World(table_normal=np.array([0.0, 0.0, 1.0]), table_point=np.zeros(3))
     gripper = SimGripper(SPEC, {}, SimContext(world))
@@ -210,3 +242,23 @@ def test_calls_before_connect_raise():
         gripper.close_jaws()
     with pytest.raises(NotConnected):
         gripper.width_m()
+
+
+def test_pads_stop_on_the_wider_object_and_pass_a_narrower_one_beside_it():
+    """A 60 mm box on a 30 mm cube it hides, grasped across both: the pads stop on the
+    box, the cube touches neither pad. Two boxes side by side, one at each pad, are both
+    between the jaws: a miss."""
+    cube = make_box(1, 0.03, 0.03, 0.03, 0.40, 0.0)
+    top = make_box(2, 0.06, 0.06, 0.025, 0.40, 0.0)
+    top.T_base_obj[2, 3] = 0.03  # resting on the cube
+    gripper, sim = make_gripper(cube, top)
+    sim.set_tcp(tcp_pose(0.40, 0.0, 0.034, 0.0))  # pads span z 0.015..0.053: both objects
+    result = gripper.close_jaws()
+    assert result.caught and sim.held_obj_id == 2, gripper.last_reason
+    assert result.width_m == pytest.approx(0.06, abs=0.001)
+    left = make_box(1, 0.025, 0.025, 0.025, 0.3855, 0.0)
+    right = make_box(2, 0.025, 0.025, 0.025, 0.4145, 0.0)
+    gripper, sim = make_gripper(left, right)
+    sim.set_tcp(tcp_pose(0.40, 0.0, GRASP_Z, 0.0))
+    assert not gripper.close_jaws().caught
+    assert gripper.last_reason == "objects 1, 2 are all between the jaws"

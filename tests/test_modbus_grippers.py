@@ -123,6 +123,43 @@ def test_activate_then_open_reads_the_max_opening(vendor, standalone):
     g.close()
 
 
+COUNT_M = {"robotiq": 0.085 / 255, "dh": 0.095 / 1000}  # one position count
+
+
+def test_preshape_reaches_the_width_and_refuses_a_bad_one(vendor, standalone):
+    """Any position request is a target (Robotiq rPR 0-255, DH 0-1000 per mille): half the
+    stroke is rPR 128 / 500 per mille, from open or from closed; widths outside
+    (0, max_opening_m] are refused before anything is sent."""
+    g = driver(vendor, standalone)
+    g.connect(timeout_s=2.0)
+    assert g.can_preshape
+    width = 0.5 * g.max_opening_m
+    for start in (g.open, g.close_jaws):
+        start()
+        n = len(standalone.frames_received)
+        g.preshape(width, timeout_s=2.0)
+        request = standalone.frames_received[n]
+        if vendor == "robotiq":  # FC16 from 0x03E8: rPR is the low byte of the 2nd register
+            assert request[:7].hex(" ") == "09 10 03 e8 00 03 06" and request[10] == 128
+        else:  # FC06 to 0x0103
+            assert request[:6].hex(" ") == "01 06 01 03 01 f4"
+        assert g.width_m() == pytest.approx(width, abs=COUNT_M[vendor])
+    n = len(standalone.frames_received)
+    for bad in (0.0, -0.01, g.max_opening_m + 0.001, float("nan")):
+        with pytest.raises(ValueError, match="pre-shape width"):
+            g.preshape(bad)
+    assert len(standalone.frames_received) == n
+    g.close()
+
+
+def test_preshape_through_the_emulator_moves_the_twin(twin_rig):
+    gripper, sim, emu = twin_rig
+    gripper.preshape(0.03, timeout_s=2.0)
+    assert emu.jaws.twin.width_m() == pytest.approx(0.03, abs=COUNT_M["dh"] + 1e-9)
+    assert gripper.width_m() == pytest.approx(0.03, abs=COUNT_M["robotiq"])
+    assert sim.held_obj_id is None and not emu.jaws.held
+
+
 def test_close_on_nothing_is_not_caught(twin_rig):
     gripper, sim, _ = twin_rig
     sim.set_tcp(tool_down_pose(np.array([0.70, 0.30, 0.05]), 0.0))  # empty table corner

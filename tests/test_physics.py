@@ -184,6 +184,36 @@ def test_a_block_is_caught_lifted_and_placed_in_the_bin(cfg2):
     assert stats["attempts"] == 1 and stats["steps"] > 0 and stats["attempt_wall_ms_mean"] > 0
 
 
+def test_a_bowl_too_wide_for_the_open_jaws_is_pinched_at_its_rim_and_placed(cfg2):
+    """The 80 mm bowl leaves the 2F-85's 85 mm opening no room (scenarios 3 and 5). Pre-
+    shaped as the planner's rim grasps are (a 25 mm slab plus two clearances), one pad
+    comes down in the hollow and one outside, their pads half a pad deep on the wall; the
+    jaws close on the wall, lift the bowl and carry it to the bin."""
+    world = scene([("bowl", 0.45, 0.0, 0.0)])
+    cell = Cell(world, cfg2)
+    spec, c_m = cell.gripper.spec, cfg2.gripper.collision_clearance_m
+    bowl = world.get(0)
+    v = bowl.vertices_base()
+    centre, top, rim_r = 0.5 * (v.min(0) + v.max(0)), v[:, 2].max(), 0.5 * np.ptp(v[:, 0])
+    width = 0.025 + 2 * c_m
+    # the outer pad's inner face a clearance outside the rim, the pads' middle a
+    # clearance below the rim's top (the tips half a pad deep)
+    x, z = centre[0] + rim_r + c_m - width / 2, top - c_m
+    cell.gripper.preshape(width)
+    assert cell.gripper.width_m() == pytest.approx(width, abs=0.001)
+    cell.move(tcp_pose(x, centre[1], top + 0.10, 0.0), 0.5)
+    cell.move(tcp_pose(x, centre[1], z, 0.0))
+    assert cell.gripper.width_m() == pytest.approx(width, abs=0.001)  # nothing hit on the way
+    caught = cell.gripper.close_jaws()
+    assert caught.caught and caught.width_m < 0.02, cell.gripper.last_reason  # the wall
+    cell.move(tcp_pose(x, centre[1], z + 0.15, 0.0))
+    assert cell.gripper.width_m() > spec.min_width_m  # still held after the lift
+    cell.move(tcp_pose(*BIN_TCP, 0.0), 0.5)
+    cell.gripper.open()
+    assert cell.gripper.last_reason == "placed object 0 in the bin"
+    assert cell.sim.objects_placed == 1 and not bowl.on_table
+
+
 def test_closing_over_nothing_says_so(cfg2):
     cell = Cell(scene([("block_25x25x25", 0.45, 0.0, 0.0)]), cfg2)
     cell.gripper.open()

@@ -8,7 +8,7 @@ import time
 import pytest
 
 from hal.base import ToolIO
-from hal.errors import DeviceError, DeviceTimeout
+from hal.errors import DeviceError, DeviceTimeout, PreshapeUnsupported
 from hal.grippers.tool_io import ToolIOGripper
 from hal.registry import driver_class
 from hal.specs import GripperSpec
@@ -106,3 +106,12 @@ def test_a_missing_caught_input_fails_at_connect():
     with pytest.raises(DeviceError, match="no tool input 7"):
         g.connect()
     assert not g.is_connected
+
+
+def test_binary_jaws_cannot_be_preshaped():
+    arm = FlangeIO()
+    g = gripper(arm)
+    assert not g.can_preshape
+    with pytest.raises(PreshapeUnsupported, match="cannot pre-shape"):
+        g.preshape(0.03)
+    assert arm.writes == []  # nothing switched

@@ -16,7 +16,9 @@ with FC06 (one register per request):
 The basic map has no fault register: a gripper that cannot serve a request answers a
 Modbus exception, which the shared client raises as DeviceFault with the exception code.
 
-Width: width = max_opening_m · position / 1000 (the stroke is specified linearly in ‰).
+Width: width = max_opening_m · position / 1000 (the stroke is specified linearly in ‰);
+any position is a target (open 1000, close 0, a pre-shape the ‰ of its width, rounded:
+0.1 mm on the AG-95).
 """
 
 from __future__ import annotations
@@ -54,6 +56,10 @@ class DHGripper(ModbusGripper):
     def position_to_width(self, permille: int) -> float:
         return self.spec.max_opening_m * permille / POS_OPEN
 
+    def width_to_position(self, width_m: float) -> int:
+        """The ‰ request of an opening (inverse of position_to_width, clamped to 0–1000)."""
+        return max(POS_CLOSED, min(POS_OPEN, round(POS_OPEN * width_m / self.spec.max_opening_m)))
+
     def _activate(self, timeout_s: float) -> None:
         self.bus.write_register(REG_INIT, FULL_INIT if self.full_init else INIT)
         self._wait_until(lambda: self.bus.read_holding(REG_INIT_STATE, 1)[0] == 1,
@@ -61,8 +67,8 @@ class DHGripper(ModbusGripper):
         self.bus.write_register(REG_FORCE, max(20, min(100, round(self.force_pct))))
         self.bus.write_register(REG_SPEED, max(1, min(100, round(self.speed_pct))))
 
-    def _request_motion(self, closing: bool) -> None:
-        self._requested = POS_CLOSED if closing else POS_OPEN
+    def _request_position(self, width_m: float) -> None:
+        self._requested = self.width_to_position(width_m)
         self.bus.write_register(REG_POSITION, self._requested)
 
     def _read_status(self) -> JawStatus:
@@ -70,8 +76,9 @@ class DHGripper(ModbusGripper):
         if state not in _STATE_REASON or not 0 <= position <= POS_OPEN:
             raise ProtocolError(f"DH status out of range: grip state {state}, "
                                 f"position {position} ‰")
-        closing = self._requested == POS_CLOSED
+        # Stale: "reached" far from the request, or "caught" short of a wider request
+        # (moving away from an object catches nothing: the state is the last move's).
         stale = ((state == REACHED and abs(position - self._requested) > POS_TOL)
-                 or (state == CAUGHT and not closing))
+                 or (state == CAUGHT and position < self._requested - POS_TOL))
         return JawStatus(moving=state == MOVING or stale, object_held=state == CAUGHT,
                          width_m=self.position_to_width(position), reason=_STATE_REASON[state])

@@ -12,7 +12,8 @@ frame (CRC mismatch, garbage) → ProtocolError; a Modbus exception reply → De
 the exception code; the port cannot be opened or drops → ConnectionLost.
 
 Vendor drivers subclass ModbusGripper and define only their register map: activation,
-the motion request and the decoding of one status read (JawStatus).
+the position request (any opening: fully open, fully closed, or a pre-shape in between)
+and the decoding of one status read (JawStatus).
 """
 
 from __future__ import annotations
@@ -137,7 +138,8 @@ class JawStatus:
 
 
 class ModbusGripper(Gripper):
-    """Open/close with polling until the motion is done, latched faults, width readback.
+    """Open/close/pre-shape with polling until the motion is done, latched faults, width
+    readback.
 
     Options: the RTUOptions fields (port required, unit default DEFAULT_UNIT, the
     vendor's factory id), speed_pct (default 100), force_pct (default 100), poll_s
@@ -182,8 +184,9 @@ class ModbusGripper(Gripper):
         """Bring the gripper to a state that accepts motion requests (blocking)."""
 
     @abc.abstractmethod
-    def _request_motion(self, closing: bool) -> None:
-        """Send the full-open or full-close request with speed_pct / force_pct."""
+    def _request_position(self, width_m: float) -> None:
+        """Send the request to move the jaws to an opening of `width_m` (0: fully closed,
+        max_opening_m: fully open) with speed_pct / force_pct; closing stops on contact."""
 
     @abc.abstractmethod
     def _read_status(self) -> JawStatus:
@@ -202,10 +205,17 @@ class ModbusGripper(Gripper):
         self.bus.close()
 
     def open(self, timeout_s: float = 3.0) -> None:
-        self._move(closing=False, timeout_s=timeout_s)
+        self._move(self.max_opening_m, timeout_s)
+
+    @property
+    def can_preshape(self) -> bool:
+        return True
+
+    def _preshape(self, width_m: float, timeout_s: float) -> None:
+        self._move(width_m, timeout_s)
 
     def close_jaws(self, timeout_s: float = 3.0) -> GripResult:
-        status = self._move(closing=True, timeout_s=timeout_s)
+        status = self._move(0.0, timeout_s)
         return GripResult(caught=status.object_held, width_m=status.width_m)
 
     def width_m(self) -> float:
@@ -225,13 +235,13 @@ class ModbusGripper(Gripper):
         self._fault = None
         self._guard(lambda: self._activate(timeout_s))
 
-    def _move(self, closing: bool, timeout_s: float) -> JawStatus:
+    def _move(self, width_m: float, timeout_s: float) -> JawStatus:
         self._require_connected()
         if self._fault is not None:
             raise DeviceFault(f"gripper is faulted, call clear_fault() first: {self._fault}",
                               code=self._fault.code)
         deadline = time.monotonic() + timeout_s
-        self._guard(lambda: self._request_motion(closing))
+        self._guard(lambda: self._request_position(width_m))
         status = self._guard(lambda: self._wait_stopped(deadline))
         self.last_reason = status.reason
         return status

@@ -16,8 +16,11 @@ Robot input (gripper status) registers, read with FC03 from 0x07D0, three regist
   0x07D2 high byte gPO (position 0–255), low byte gCU (current, ~10 mA per count)
 Activation: write rACT = 0 (reset, also clears faults), then rACT = 1, poll until gSTA = 3.
 Motion: write rACT | rGTO with rPR / rSP / rFR; it is done when gPR echoes rPR and gOBJ ≠ 0.
+Any rPR is a target (the fingers stop there, or earlier on contact): open is 0, close 255,
+a pre-shape the byte of its width.
 
-Width: linear in the position byte, width = max_opening_m · (255 − gPO) / 255. The real
+Width: linear in the position byte, width = max_opening_m · (255 − gPO) / 255 (and a
+requested width to rPR the same way, rounded to the nearest count, 0.33 mm). The real
 2F-85 stroke is close to linear but its pads meet a little before 255; the map is an
 uncalibrated approximation, good enough for "something is held" and slip checks.
 """
@@ -70,6 +73,11 @@ class RobotiqGripper(ModbusGripper):
     def position_to_width(self, gPO: int) -> float:
         return self.spec.max_opening_m * (POS_CLOSED - gPO) / POS_CLOSED
 
+    def width_to_position(self, width_m: float) -> int:
+        """The rPR byte of an opening (inverse of position_to_width, clamped to 0–255)."""
+        share = width_m / self.spec.max_opening_m
+        return max(POS_OPEN, min(POS_CLOSED, round(POS_CLOSED * (1.0 - share))))
+
     def _activate(self, timeout_s: float) -> None:
         self.bus.write_registers(OUTPUT_REG, [0, 0, 0])  # rACT = 0: reset, clears faults
         self.bus.write_registers(OUTPUT_REG, [R_ACT << 8, 0, 0])
@@ -80,8 +88,8 @@ class RobotiqGripper(ModbusGripper):
 
         self._wait_until(activated, "Robotiq activation (gSTA 3)", timeout_s)
 
-    def _request_motion(self, closing: bool) -> None:
-        self._requested = POS_CLOSED if closing else POS_OPEN
+    def _request_position(self, width_m: float) -> None:
+        self._requested = self.width_to_position(width_m)
         speed_force = pct_to_byte(self.speed_pct) << 8 | pct_to_byte(self.force_pct)
         self.bus.write_registers(OUTPUT_REG, [(R_ACT | R_GTO) << 8, self._requested, speed_force])
 

@@ -11,6 +11,9 @@ this driver only switches those lines:
     since nothing reports the end of the motion;
   io_timeout_s (default 1.0): timeout of each tool I/O call on the arm.
 
+The valves only open or shut: the jaws cannot be pre-shaped to a given opening
+(`can_preshape` is False, so the cell plans no rim grasps for it).
+
 There is no position feedback, so widths are stated, not measured: width_m() returns
 max_opening_m after open(); after close_jaws() it returns 0.0 when the caught input says
 nothing is held, and NaN (width unknown) when something is held or no caught input is

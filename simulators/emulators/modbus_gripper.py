@@ -10,14 +10,17 @@ Served function codes: 03 / 04 (read holding / input registers), 06 (write one r
 16 (write registers); anything else gets exception 1, an unmapped address exception 2.
 Requests for another unit id are ignored (as on a shared RS-485 bus).
 
-Jaw motion: with a gripper twin (simulators.gripper_twin.SimGripper on a SimContext) a
-close request runs twin.close_jaws() and an open request twin.open(), in a worker thread
-so status polls are answered meanwhile; the vendor's object / grip state comes from the
-GripResult, the position from the twin's width (so a slippery object that slides out
-reads back as dropped, jaws shut). Without a twin the jaws move to the requested position
-at constant speed (full stroke in `travel_s`) and never hold anything. The register maps
-are written from the vendor manuals here, independently of the drivers in hal/grippers/,
-so that a driver's mistake in addresses or units shows in the tests.
+Jaw motion: both manuals take any position request as a target (Robotiq rPR 0–255, DH
+0–1000 ‰), the fingers stopping there or on contact. With a gripper twin
+(simulators.gripper_twin.SimGripper on a SimContext) a fully-closed request runs
+twin.close_jaws(), a fully-open one twin.open() and any other twin.preshape(width), in a
+worker thread so status polls are answered meanwhile; the vendor's object / grip state
+comes from the GripResult, the position from the twin's width (so a slippery object that
+slides out reads back as dropped, jaws shut). Without a twin the jaws move to the
+requested position at constant speed (full stroke in `travel_s`) and never hold
+anything. The register maps are written from the vendor manuals here, independently of
+the drivers in hal/grippers/, so that a driver's mistake in addresses or units shows in
+the tests.
 
 Fault knobs: set_fault(code) (Robotiq: gFLT = code until a reset, rACT = 0; DH, whose basic
 map has no fault register: every request answered with Modbus exception `code`; code 0
@@ -94,16 +97,18 @@ class Jaws:
             self._t1 = self._t0 + self.travel_s * abs(target_width_m - w0) / self.max_opening_m
             return
         self._busy = True
-        self._worker = threading.Thread(target=self._run_twin, args=(target_width_m < w0,),
+        self._worker = threading.Thread(target=self._run_twin, args=(target_width_m,),
                                         daemon=True)
         self._worker.start()
 
-    def _run_twin(self, closing: bool) -> None:
+    def _run_twin(self, target_width_m: float) -> None:
         try:
-            if closing:
+            if target_width_m <= 0.0:
                 self.held = self.twin.close_jaws(timeout_s=60.0).caught
-            else:
+            elif target_width_m >= self.max_opening_m:
                 self.twin.open(timeout_s=60.0)
+            else:
+                self.twin.preshape(target_width_m, timeout_s=60.0)
         finally:
             self._busy = False
 
