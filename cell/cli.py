@@ -32,6 +32,14 @@ def _load_to_start(path: str):
     return cfg
 
 
+def _config_invalid(path: str) -> bool:
+    """True (after saying so on stderr) when the system file at `path` does not validate."""
+    _, err = _load(path)
+    if err is not None:
+        print(f"{path}: invalid configuration; run `cell validate --config {path}`", file=sys.stderr)
+    return err is not None
+
+
 def _scenario_seed(args, cfg) -> tuple[int, int]:
     """--scenario / --seed, defaulting to the system file's `sim:` section."""
     sim = cfg.system.sim
@@ -245,21 +253,15 @@ def cmd_record(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    for path in args.config:
-        _, err = _load(path)
-        if err is not None:
-            print(f"{path}: invalid configuration; run `cell validate --config {path}`", file=sys.stderr)
-            return EXIT_CONFIG
+    if any(_config_invalid(path) for path in args.config):
+        return EXIT_CONFIG
     from cell.bench import main_bench
 
     return main_bench(args)
 
 
 def cmd_bench_control(args) -> int:
-    _, err = _load(args.config)
-    if err is not None:
-        print(f"{args.config}: invalid configuration; run `cell validate --config {args.config}`",
-              file=sys.stderr)
+    if _config_invalid(args.config):
         return EXIT_CONFIG
     from cell.bench import bench_control
 
@@ -296,10 +298,7 @@ def cmd_bench_fuzz(args) -> int:
 
 
 def cmd_bench_soak(args) -> int:
-    _, err = _load(args.config)
-    if err is not None:
-        print(f"{args.config}: invalid configuration; run `cell validate --config {args.config}`",
-              file=sys.stderr)
+    if _config_invalid(args.config):
         return EXIT_CONFIG
     from cell.soak import bench_soak
 

@@ -649,9 +649,7 @@ class CellController:
         with self._cv:
             ending = (self.stop_requested or self._exit_requested
                       or self._cycles_this_start >= self.max_cycles)
-        if pre is None or ending or not pre.wait_captured(timeout_s=2.0):
-            return False
-        return True
+        return pre is not None and not ending and pre.wait_captured(timeout_s=2.0)
 
     def _go_home_if_away(self) -> None:
         home = self.dev.model.spec.home_rad

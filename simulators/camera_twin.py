@@ -132,15 +132,12 @@ class _ArmScene:
     colors: np.ndarray  # (n_capsules, 3) float32
 
 
-def camera_rays(spec: CameraSpec, T_base_cam: np.ndarray,
-                rect: tuple[int, int, int, int] | None = None) -> np.ndarray:
+def camera_rays(spec: CameraSpec, T_base_cam: np.ndarray) -> np.ndarray:
     """(H, W, 6) float32 rays in the base frame: origin, direction with camera z = 1
-    through each pixel centre (u, v) = (column, row); with `rect` (v0, v1, u0, u1), only
-    the rays of rows v0:v1 and columns u0:u1."""
+    through each pixel centre (u, v) = (column, row)."""
     K = spec.intrinsics
-    v0, v1, u0, u1 = rect or (0, K.height_px, 0, K.width_px)
-    u = (np.arange(u0, u1) - K.cx) / K.fx
-    v = (np.arange(v0, v1) - K.cy) / K.fy
+    u = (np.arange(K.width_px) - K.cx) / K.fx
+    v = (np.arange(K.height_px) - K.cy) / K.fy
     d_cam = np.stack(np.broadcast_arrays(u[None, :], v[:, None], 1.0), axis=-1)
     d_base = d_cam @ T_base_cam[:3, :3].T
     origin = np.broadcast_to(T_base_cam[:3, 3], d_base.shape)
