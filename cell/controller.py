@@ -34,7 +34,7 @@ import numpy as np
 from cell.config import SystemConfig
 from cell.machine import ACTIVE, PAUSABLE, State, attach_machine
 from cell.prefetch import Prefetch, Prefetched
-from cell.wiring import Devices, T_base_cam_of, pick_area_of
+from cell.wiring import Devices, T_base_cam_of, gripper_geometry_of, pick_area_of
 from hal.base import ArmState, Frame
 from hal.errors import DeviceError, DeviceFault
 from motion.errors import MotionError
@@ -662,16 +662,9 @@ class CellController:
 
     def _planner_inputs(self) -> tuple[PerceptionParams, GripperGeometry]:
         if getattr(self, "_planner_cfg", None) is None:
-            g = self.cfg.gripper
             params = PerceptionParams(**self.cfg.system.perception.model_dump(
                 exclude={"method", "checkpoint"}))
-            geometry = GripperGeometry(
-                opening_m=g.max_opening_m, min_width_m=g.min_width_m,
-                finger_depth_m=g.finger_depth_m, finger_width_m=g.finger_width_m,
-                finger_thickness_m=g.finger_thickness_m, finger_length_m=g.finger_length_m,
-                palm_width_m=g.palm_width_m, palm_thickness_m=g.palm_thickness_m,
-                clearance_m=g.collision_clearance_m, preshape=self.dev.gripper.can_preshape)
-            self._planner_cfg = (params, geometry)
+            self._planner_cfg = (params, gripper_geometry_of(self.cfg, self.dev.gripper.can_preshape))
         return self._planner_cfg
 
     def _scene(self) -> SceneCloud:

@@ -16,6 +16,7 @@ from hal.specs import CameraSpec, DepthNoise, GripperSpec
 from motion.robot import RobotModel, robot_spec_from_dict
 from motion.safety import SafetyLimits
 from motion.types import WorkspaceBox
+from perception.grasp_planner import GripperGeometry
 
 
 @dataclass
@@ -55,6 +56,18 @@ def workspace_of(cfg: SystemConfig) -> WorkspaceBox:
 
 def pick_area_of(cfg: SystemConfig) -> WorkspaceBox:
     return _box(cfg.system.pick_area)
+
+
+def gripper_geometry_of(cfg: SystemConfig, preshape: bool) -> GripperGeometry:
+    """The grasp planner's gripper (configs/grippers/); `preshape`: the driver can open
+    to a given width (hal.base.Gripper.can_preshape), which rim grasps need."""
+    g = cfg.gripper
+    return GripperGeometry(
+        opening_m=g.max_opening_m, min_width_m=g.min_width_m, finger_depth_m=g.finger_depth_m,
+        finger_width_m=g.finger_width_m, finger_thickness_m=g.finger_thickness_m,
+        finger_length_m=g.finger_length_m, palm_width_m=g.palm_width_m,
+        palm_thickness_m=g.palm_thickness_m, clearance_m=g.collision_clearance_m,
+        preshape=preshape)
 
 
 def camera_spec_of(cfg: SystemConfig) -> CameraSpec:
@@ -136,13 +149,16 @@ def checkpoint_path(cfg: SystemConfig, checkpoint: str | None = None) -> Path:
     return path if path.is_absolute() or checkpoint else cfg.path.parent / path
 
 
-def build_detector(cfg: SystemConfig, method: str | None = None, checkpoint: str | None = None):
-    """The detector of `method` (default: the config's `perception.method`)."""
+def build_detector(cfg: SystemConfig, method: str | None = None, checkpoint: str | None = None,
+                   params=None):
+    """The detector of `method` (default: the config's `perception.method`) with `params`
+    (a PerceptionParams; default: the config's `perception:` section)."""
     from perception.types import PerceptionParams
 
     p = cfg.system.perception
     method = method or p.method
-    params = PerceptionParams(**p.model_dump(exclude={"method", "checkpoint"}))
+    if params is None:
+        params = PerceptionParams(**p.model_dump(exclude={"method", "checkpoint"}))
     if method == "baseline":
         from perception.baseline import BaselineDetector
 

@@ -11,7 +11,7 @@ import enum
 import math
 import threading
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -274,11 +274,14 @@ class Gripper(Device):
     @abc.abstractmethod
     def open(self, timeout_s: float = 3.0) -> None: ...
 
+    # The jaws can be sent to a given opening (`preshape`); a binary gripper (a valve, open
+    # or shut) cannot. A class attribute, so a tool with no device (`cell detect`) can ask
+    # the configured driver's class.
+    PRESHAPE: ClassVar[bool] = False
+
     @property
     def can_preshape(self) -> bool:
-        """The jaws can be sent to a given opening (`preshape`); a binary gripper (a valve,
-        open or shut) cannot."""
-        return False
+        return self.PRESHAPE
 
     def preshape(self, width_m: float, timeout_s: float = 3.0) -> None:
         """Move the jaws to an opening of `width_m` and stop there (blocking), e.g. before

@@ -158,6 +158,7 @@ class SimGripper(Gripper):
     Modbus unit); the twin has no use for them."""
 
     Options = TwinOptions
+    PRESHAPE = True
 
     def __init__(self, spec: GripperSpec, options: dict, sim: SimContext) -> None:
         super().__init__()
@@ -211,10 +212,6 @@ class SimGripper(Gripper):
         self._require_connected()
         self._raise_injected()
         self._open_to(self.spec.max_opening_m, timeout_s)
-
-    @property
-    def can_preshape(self) -> bool:
-        return True
 
     def _preshape(self, width_m: float, timeout_s: float) -> None:
         """To an opening of `width_m`; no grasp is judged (nothing is between the jaws

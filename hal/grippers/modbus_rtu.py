@@ -146,6 +146,7 @@ class ModbusGripper(Gripper):
     (status poll period, default 0.01 s)."""
 
     DEFAULT_UNIT = 1
+    PRESHAPE = True  # a position request (Robotiq rPR, DH position register)
 
     class Options(DriverOptions):
         port: Annotated[FilePath, Field(min_length=1)]  # the serial device, e.g. /dev/ttyUSB0
@@ -206,10 +207,6 @@ class ModbusGripper(Gripper):
 
     def open(self, timeout_s: float = 3.0) -> None:
         self._move(self.max_opening_m, timeout_s)
-
-    @property
-    def can_preshape(self) -> bool:
-        return True
 
     def _preshape(self, width_m: float, timeout_s: float) -> None:
         self._move(width_m, timeout_s)
