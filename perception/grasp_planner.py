@@ -14,6 +14,8 @@ every candidate's frame together):
     ------------------  ------------------------------------------------------------------
     `obstacle_points`   drops table points (within grasp_table_band_m of the fitted plane);
                         everything else, the target included, is an obstacle somewhere
+    `join_loose`        unassigned points touching the target (grasp_join_radius_m) are
+                        its own; fragments (SC −1) are unassigned (`scene_from_voxels`)
     `candidate_yaws`    eq. 4 (edge_yaw) and eq. 4 + 90°, then a grid every
                         grasp_yaw_step_deg
     `candidate_offsets` jaws' centre at the middle of the instance's extent, offset along
@@ -243,12 +245,16 @@ class GraspPlan:
 def scene_from_voxels(voxels: np.ndarray, voxel_of_point: np.ndarray, idx_crop: np.ndarray,
                       n_cloud: int, instances: Iterable[Instance]) -> SceneCloud:
     """The detector's voxel cloud labelled with instance ids: a voxel holding any point of
-    an instance takes its id (−1 for none). `voxel_of_point` maps the cropped points
-    (cloud indices `idx_crop`) to voxels; instances index the cloud of `n_cloud` points."""
+    an instance takes its id (−1 for none; a fragment with SC −1, fewer than N_θ points,
+    is no object to plan around either: its points are unassigned). `voxel_of_point` maps
+    the cropped points (cloud indices `idx_crop`) to voxels; instances index the cloud of
+    `n_cloud` points."""
     crop_pos = np.full(n_cloud, -1, dtype=np.int64)
     crop_pos[idx_crop] = np.arange(len(idx_crop))
     label = np.full(len(voxels), -1, dtype=np.int64)
     for inst in instances:
+        if inst.score < 0:
+            continue
         pos = crop_pos[np.asarray(inst.point_idx, dtype=np.int64)]
         label[voxel_of_point[pos[pos >= 0]]] = inst.instance_id
     return SceneCloud(np.asarray(voxels, dtype=float), label)
@@ -768,8 +774,8 @@ def plan_instance(scene: SceneCloud, obstacles: np.ndarray, inst: Instance, tabl
     pre-shape width) come last, only for a gripper that can pre-shape and only when no
     straddling candidate is feasible (an object too wide for the opening)."""
     g, P = gripper, params
-    labels_all = scene.label[obstacles]
     p_obs = scene.p_base[obstacles]
+    labels_all = join_loose(p_obs, scene.label[obstacles], inst.instance_id, P.grasp_join_radius_m)
     own = labels_all == inst.instance_id
     if not np.any(own):
         return None
@@ -802,6 +808,24 @@ def plan_instance(scene: SceneCloud, obstacles: np.ndarray, inst: Instance, tabl
         grasps = _concat(grasps, _judge(loc, j[m], pos[m], offset[m], inst.instance_id, table,
                                         g, P, failed, preshape_m=float(width)))
     return grasps
+
+
+def join_loose(p: np.ndarray, label: np.ndarray, target: int, radius_m: float) -> np.ndarray:
+    """`label` with the unassigned points (−1) within `radius_m` of the target's points,
+    and nearer to them than to any other instance's, relabelled as the target: the
+    voxels inside or along an object that its proposal missed (mask edges, a side face
+    split off as a fragment below N_θ) would otherwise block every grasp of it as
+    "unassigned points between the jaws"."""
+    loose, own = np.flatnonzero(label < 0), label == target
+    if not len(loose) or not np.any(own):
+        return label
+    d_own = cKDTree(p[own]).query(p[loose], distance_upper_bound=radius_m)[0]
+    others = (label >= 0) & ~own
+    d_other = (cKDTree(p[others]).query(p[loose], distance_upper_bound=radius_m)[0]
+               if np.any(others) else np.full(len(loose), np.inf))
+    out = label.copy()
+    out[loose[np.isfinite(d_own) & (d_own < d_other)]] = target
+    return out
 
 
 def _label_name(label: int, target: int) -> str:
@@ -854,8 +878,11 @@ def summarise(grasps: GraspSet) -> tuple[str, dict[str, int]]:
         text = next(iter(families))
         return (f"every candidate: {text} ({whole_yaws(text)} of {n_yaws} yaws, "
                 f"{len(grasps)} candidates)"), families
-    parts = [f"{text} x{count} (all of {whole_yaws(text)} yaws)"
-             for text, count in list(families.items())[:3]]
+    def part(text: str, count: int) -> str:
+        n = whole_yaws(text)
+        return f"{text} x{count}" + (f" (every candidate at {n} yaw(s))" if n else "")
+
+    parts = [part(text, count) for text, count in list(families.items())[:3]]
     return (f"no feasible candidate of {len(grasps)} over {n_yaws} yaws: "
             + "; ".join(parts)), families
 

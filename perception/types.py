@@ -14,6 +14,8 @@ from perception.errors import InvalidInput
 class PointCloud:
     p_base: np.ndarray  # (N, 3) float64, robot base frame
     rgb: np.ndarray | None = None  # (N, 3) uint8
+    # (N,) row-major flat index of each point's pixel, for a cloud from a depth image
+    pixel_index: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -165,6 +167,9 @@ class PerceptionParams:
     grasp_centre_tol: float = 0.15  # across-jaw offset allowed, a share of the width
     grasp_normal_k: int = 10  # PCA neighbours per normal (target points)
     grasp_stray_points: int = 1  # points a gripper box may hold (noise, flying pixels)
+    # Unassigned points this close to the target (and nearer it than any other instance)
+    # count as the target's own when its grasps are planned (grasp_planner.join_loose).
+    grasp_join_radius_m: float = 0.0075
     # A grasp that failed is not tried again within this distance and yaw.
     grasp_retry_radius_m: float = 0.01
     grasp_retry_deg: float = 10.0

@@ -135,6 +135,23 @@ def test_unassigned_points_are_obstacles_too():
     assert np.all(g.reason[across_x] == PADS) and np.all(g.blocker[across_x] == -1)
 
 
+def test_unassigned_points_in_and_along_the_target_are_its_own():
+    """Voxels of a lying can that its proposal missed (scattered over it, a seam: D455
+    noise, MuJoCo scenario 4) blocked every grasp of it as "unassigned points between
+    the jaws"; joined to the target they are held, not avoided. Clutter farther than
+    grasp_join_radius_m stays an obstacle (the test above)."""
+    from dataclasses import replace
+
+    whole = box(0.06, 0.12, 0.05)
+    rng = np.random.default_rng(0)
+    missed = (np.abs(whole[:, 1]) < 0.004) | (rng.random(len(whole)) < 0.2)
+    scene, (t,) = scene_of(whole[~missed], unassigned=whole[missed])
+    no_join = plan_grasps(scene, [t], TABLE, GRIPPER, replace(PARAMS, grasp_join_radius_m=1e-6))
+    assert not no_join.choices and "unassigned points between the jaws" in no_join.plans[0].families
+    result = plan(scene, [t])
+    assert result.choices and result.choices[0].instance_id == t.instance_id
+
+
 # ---------------------------------------------------------------- stacks
 @pytest.mark.parametrize("support_side_m", [0.12, 0.05])
 def test_the_top_of_a_stack_is_grasped_above_its_support(support_side_m):
@@ -396,6 +413,10 @@ def test_scene_from_voxels_labels_each_voxel_with_its_instance():
             Instance(3, np.array([3]), np.zeros(3), 0.9, 1.0, 1.0, 1)]
     scene = scene_from_voxels(voxels, voxel_of_point, idx_crop, len(cloud), inst)
     assert scene.label.tolist() == [7, -1, 3]
+    # a fragment (SC −1: fewer than N_θ points) is no object to plan around: unassigned
+    inst[1].score = -1.0
+    scene = scene_from_voxels(voxels, voxel_of_point, idx_crop, len(cloud), inst)
+    assert scene.label.tolist() == [7, -1, -1]
 
 
 def test_grasp_selection_is_a_perception_key_of_the_system_file():
