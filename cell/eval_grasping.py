@@ -77,6 +77,11 @@ def eval_grasping(config: str, scenario: int, episodes: int, seed: int,
             cycles = [json.loads(x) for x in (Path(out) / "cycles.jsonl").read_text().splitlines()]
         failures = [c for c in cycles if c.get("outcome") in FAILED]
         reasons.update(_reason_key(c["outcome"], c.get("reason", "")) for c in failures)
+        # Let go over the bin (the cell's "placed") but not at rest in it at the end:
+        # bounced or slid out, or still moving when the run ended.
+        missing = report["objects_picked"] - devices.sim.objects_placed
+        if missing > 0:
+            reasons["placed: released over the bin, not at rest in it"] += missing
         rows.append({"seed": s, "objects": report["objects_total"],
                      "placed": devices.sim.objects_placed, "attempts": report["attempts"],
                      "sim_s": report["sim_s"], "wall_s": report["wall_s"],
