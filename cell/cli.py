@@ -252,6 +252,35 @@ def cmd_record(args) -> int:
     return EXIT_OK
 
 
+def cmd_detect(args) -> int:
+    cfg = _load_to_start(args.config)
+    if cfg is None:
+        return EXIT_CONFIG
+    overrides = _overrides(args.set)
+    if overrides is None:
+        return EXIT_CONFIG
+    from cell.detect import parse_index, run_detect
+    from cell.evaluate import perception_params
+    from hal.errors import DeviceError, UnknownDriver
+    from perception.errors import PerceptionError
+
+    try:
+        parse_index(args.index)
+        params = perception_params(cfg, overrides)
+    except ValueError as exc:
+        print(f"cell detect: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        failed = run_detect(cfg, args, params, echo=lambda line: print(line, flush=True))
+    except (DeviceError, UnknownDriver, PerceptionError, ValueError) as exc:
+        print(f"cell detect: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    if failed:
+        print(f"cell detect: perception refused {failed} frame(s) (their rows in "
+              f"{Path(args.out) / 'detections.jsonl'} say why)", file=sys.stderr)
+    return EXIT_FAILED if failed else EXIT_OK
+
+
 def cmd_bench(args) -> int:
     if any(_config_invalid(path) for path in args.config):
         return EXIT_CONFIG
@@ -533,6 +562,20 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--seed", type=int, help="scenario seed")
     rc.set_defaults(func=cmd_record)
 
+    dt = sub.add_parser("detect", help="perception and grasp choice on recorded frames (no arm "
+                        "or gripper): label images, overlays, top views, a JSON line per frame")
+    dt.add_argument("--config", required=True, help="system file: camera pose, pick area, "
+                    "perception, gripper")
+    dt.add_argument("--frames", required=True, metavar="DIR|X.db3",
+                    help="a cdrgp-frames-v1 folder (cell record, or hand-made) or a RealSense .db3")
+    dt.add_argument("--index", metavar="I|I-J", help="only frame I, or frames I to J (from 0)")
+    dt.add_argument("--method", choices=METHODS, help="detector (default: the system's)")
+    dt.add_argument("--checkpoint", help="network weights (default: the system's)")
+    _set_arg(dt)
+    dt.add_argument("--out", required=True, help="output folder")
+    dt.add_argument("--json", action="store_true", help="print each frame's JSON row")
+    dt.set_defaults(func=cmd_detect)
+
     b = sub.add_parser("bench", help="benchmarks that print JSON")
     bsub = b.add_subparsers(dest="bench", required=True)
     bs = bsub.add_parser("sim", help="simulated cells over systems x scenarios x seeds")
@@ -648,8 +691,10 @@ def build_parser() -> argparse.ArgumentParser:
     e2.set_defaults(func=cmd_eval_table2)
 
     from cell.calibrate import add_calibrate_parser
+    from cell.table_pose import add_parser as add_table_pose_parser
 
     add_calibrate_parser(sub)
+    add_table_pose_parser(sub)
 
     sc = sub.add_parser("scenarios", help="list the simulated scenarios")
     sc.set_defaults(func=cmd_scenarios)

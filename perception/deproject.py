@@ -109,4 +109,4 @@ def frame_to_cloud(depth_m: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray,
     p_cam, pixel_index = depth_to_points_cam(depth_m, K)
     p_base = camera_to_base(p_cam, T_base_cam[:3, :3], T_base_cam[:3, 3])
     rgb = None if color is None else np.asarray(color).reshape(-1, 3)[pixel_index]
-    return PointCloud(p_base=p_base, rgb=rgb)
+    return PointCloud(p_base=p_base, rgb=rgb, pixel_index=pixel_index)

@@ -21,6 +21,15 @@ Directory format `cdrgp-frames-v1` (one directory per recording):
      "frames": [{"stamp_s": 0.0, "depth": "frame_000000_depth.png",
                  "color": "frame_000000_color.png"}, ...]}
 
+A hand-made folder (frames from elsewhere) needs only `format`, `intrinsics`,
+`depth_unit_m` and `frames` with a `depth` (and `color`) file each: `serial`,
+`camera_model`, `stamp_s` (0), `has_color` (every frame lists a colour image) and
+`T_base_cam` (identity; `cell detect` and the replay camera pose frames by the system
+file anyway) are optional. The intrinsics may use librealsense's names instead
+(`width`, `height`, `ppx`, `ppy`, and `model` / `coeffs`, which must be zero: the
+pinhole deprojection does not undistort). The file names are free; the images may be
+other tools' 16-bit depth PNGs (e.g. millimetres: depth_unit_m 0.001).
+
 Depth is stored as round(depth_m / depth_unit_m); depths that do not fit 16 bits, and
 non-finite or non-positive ones, are stored as 0 (no return). All frames of a recording
 share one camera and one set of intrinsics.
@@ -42,8 +51,8 @@ from typing import Annotated, Generator, Literal
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
-from pydantic import (BaseModel, ConfigDict, Field, ValidationError, field_validator,
-                      model_validator)
+from pydantic import (AliasChoices, BaseModel, ConfigDict, Field, ValidationError,
+                      field_validator, model_validator)
 
 from hal.base import Camera, CameraIntrinsics, Frame
 from hal.errors import DeviceError, ProtocolError
@@ -170,7 +179,7 @@ _FileName = Annotated[str, Field(max_length=255)]
 
 class _FrameMeta(BaseModel):
     model_config = _META
-    stamp_s: float
+    stamp_s: float = 0.0
     depth: _FileName
     color: _FileName | None = None
 
@@ -180,14 +189,32 @@ class _FrameMeta(BaseModel):
         return name if name is None else _plain_name(name)
 
 
+# librealsense's rs2_intrinsics names (width, height, ppx, ppy, model, coeffs), as
+# `rs-enumerate-devices -c` and pyrealsense2 print them, are accepted beside ours.
+_DISTORTION_MODELS = ("none", "brown_conrady", "modified_brown_conrady",
+                      "inverse_brown_conrady", "kannala_brandt4", "ftheta")
+
+
 class _IntrinsicsMeta(BaseModel):
     model_config = _META
-    width_px: _Px
-    height_px: _Px
+    width_px: _Px = Field(validation_alias=AliasChoices("width_px", "width"))
+    height_px: _Px = Field(validation_alias=AliasChoices("height_px", "height"))
     fx: Annotated[float, Field(gt=0)]
     fy: Annotated[float, Field(gt=0)]
-    cx: float
-    cy: float
+    cx: float = Field(validation_alias=AliasChoices("cx", "ppx"))
+    cy: float = Field(validation_alias=AliasChoices("cy", "ppy"))
+    model: Literal[_DISTORTION_MODELS] = "none"
+    coeffs: Annotated[list[float], Field(min_length=4, max_length=5)] = [0.0] * 5
+
+    @field_validator("coeffs")
+    @classmethod
+    def _undistorted(cls, coeffs: list[float]) -> list[float]:
+        # Deprojection is a plain pinhole: a distorted stream would put points off by
+        # pixels at the image edges, so it is refused rather than silently misplaced.
+        if any(c != 0.0 for c in coeffs):
+            raise ValueError(f"lens distortion {coeffs} is not modelled: record the depth "
+                             f"aligned to a stream with zero coeffs, or undistort the images")
+        return coeffs
 
     @model_validator(mode="after")
     def _principal_point_inside(self):
@@ -201,21 +228,25 @@ class _Meta(BaseModel):
     model_config = _META
     format: Literal[FORMAT]
     camera_model: Annotated[str, Field(max_length=256)] = ""
-    serial: Annotated[str, Field(max_length=256)]
+    serial: Annotated[str, Field(max_length=256)] = ""
     intrinsics: _IntrinsicsMeta | None
     # A count is at most a metre; a finer unit than 1 µm does not fit 16 bits usefully.
     depth_unit_m: Annotated[float, Field(ge=1e-6, le=1.0)]
-    has_color: bool
+    has_color: bool | None = None  # None: true when every frame lists a colour image
     T_base_cam: Annotated[list[Annotated[list[float], Field(min_length=4, max_length=4)]],
-                          Field(min_length=4, max_length=4)] | None
+                          Field(min_length=4, max_length=4)] | None = None
     frames: list[_FrameMeta]
 
     @model_validator(mode="after")
     def _frames_complete(self):
-        if self.frames and (self.intrinsics is None or self.T_base_cam is None):
-            raise ValueError("a recording with frames needs intrinsics and T_base_cam")
-        if self.has_color and any(f.color is None for f in self.frames):
+        if self.frames and self.intrinsics is None:
+            raise ValueError("a recording with frames needs intrinsics")
+        colours = [f.color is not None for f in self.frames]
+        if self.has_color and not all(colours):
             raise ValueError("has_color is true but a frame lists no colour image")
+        if self.has_color is None and any(colours) and not all(colours):
+            raise ValueError(f"frames {[i for i, c in enumerate(colours) if not c][:5]} list "
+                             f"no colour image but others do: all frames or none")
         return self
 
 
@@ -251,9 +282,12 @@ def _load_meta(directory: Path) -> _Recording:
                None if f.color is None else _inside(directory, f.color, path)) for f in m.frames]
     return _Recording(
         serial=m.serial,
-        intrinsics=CameraIntrinsics(**m.intrinsics.model_dump()) if frames else None,
-        depth_unit_m=m.depth_unit_m, has_color=m.has_color,
-        T_base_cam=np.asarray(m.T_base_cam, dtype=float) if frames else None,
+        intrinsics=CameraIntrinsics(**m.intrinsics.model_dump(exclude={"model", "coeffs"}))
+        if frames else None,
+        depth_unit_m=m.depth_unit_m,
+        has_color=bool(frames) and all(c is not None for _, _, c in frames) if m.has_color is None
+        else m.has_color,
+        T_base_cam=None if m.T_base_cam is None else np.asarray(m.T_base_cam, dtype=float),
         frames=frames)
 
 
@@ -284,7 +318,8 @@ def _read_directory(directory: Path, T_base_cam: np.ndarray | None) -> Generator
 def _directory_frames(directory: Path, rec: _Recording,
                       T_base_cam: np.ndarray | None) -> Generator[Frame, None, None]:
     k = rec.intrinsics
-    T = rec.T_base_cam if T_base_cam is None else np.asarray(T_base_cam, dtype=float)
+    T = np.asarray(T_base_cam if T_base_cam is not None else
+                   rec.T_base_cam if rec.T_base_cam is not None else np.eye(4), dtype=float)
     hw = (k.height_px, k.width_px) if k is not None else (0, 0)
     for stamp_s, depth_name, color_name in rec.frames:
         z16 = _read_png(directory / depth_name, "I;16", hw)
@@ -297,7 +332,7 @@ def read_recording(path: str | Path,
                    T_base_cam: np.ndarray | None = None) -> Generator[Frame, None, None]:
     """Frames of a recording, in order: a `cdrgp-frames-v1` directory or a RealSense
     `.db3` file. Frames carry `T_base_cam` when given, else the recorded pose (identity
-    for `.db3`, which has none). The metadata is checked at once; frames are read as the
+    for `.db3` and for a folder that records none). The metadata is checked at once; frames are read as the
     iterator advances (close() it to release a .db3 playback early)."""
     path = Path(path)
     if path.suffix == ".db3":
