@@ -369,11 +369,28 @@ def _rewrite_path(lines: list[str], path: tuple[str, ...], src_dir: Path, out_di
     return True
 
 
-def calibrated_text(cfg: SystemConfig, out: Path, T_base_cam: np.ndarray, comment: list[str]) -> str:
+def _replace_boxes(lines: list[str], boxes: dict[str, tuple[np.ndarray, np.ndarray]],
+                   src: Path) -> None:
+    """Replace the top-level min/max box entries named in `boxes` (pick_area, workspace)."""
+    for key, (lo, hi) in boxes.items():
+        span = _key_span(lines, (key,))
+        if span is None:
+            raise CalibrationError(f"{src}: no block-style {key} entry to replace")
+        start, end, ind = span
+        pad = " " * ind
+        lines[start:end] = [f"{pad}{key}:", f"{pad}  min: [{', '.join(f'{x:.4f}' for x in lo)}]",
+                            f"{pad}  max: [{', '.join(f'{x:.4f}' for x in hi)}]"]
+
+
+def calibrated_text(cfg: SystemConfig, out: Path, T_base_cam: np.ndarray, comment: list[str],
+                    boxes: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> str:
     """The system file's text with camera.T_base_cam replaced (comments kept, `comment`
-    lines above the new value); folder references re-expressed for out's folder."""
+    lines above the new value) and the `boxes` given (name → (min, max)); folder
+    references re-expressed for out's folder."""
     src = Path(cfg.path)
     lines = src.read_text(encoding="utf-8").splitlines()
+    if boxes:
+        _replace_boxes(lines, boxes, src)
     span = _key_span(lines, ("camera", "T_base_cam"))
     if span is None:
         raise CalibrationError(f"{src}: no block-style camera.T_base_cam entry to replace")
@@ -405,14 +422,14 @@ def check_out_path(cfg: SystemConfig, out: Path, force: bool) -> None:
 
 
 def write_calibrated(cfg: SystemConfig, out: Path, T_base_cam: np.ndarray, comment: list[str],
-                     force: bool) -> None:
+                     force: bool, boxes: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
     """Write the new system file and check that it loads with the new T_base_cam."""
     from cell.wiring import T_base_cam_of
 
     check_out_path(cfg, out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(out.name + ".partial")  # beside out: same relative references
-    partial.write_text(calibrated_text(cfg, out, T_base_cam, comment), encoding="utf-8")
+    partial.write_text(calibrated_text(cfg, out, T_base_cam, comment, boxes), encoding="utf-8")
     try:
         written = T_base_cam_of(load_system(partial))
     except ConfigError as exc:
