@@ -106,6 +106,12 @@ def cmd_run(args) -> int:
         max_cycles=args.max_cycles or s.cell.max_cycles,
         speed_factor=args.speed if args.speed is not None else s.sim.speed_factor,
     )
+    if opts.sim and s.camera.driver == "replay":
+        # A recording cannot answer the twin arm's picks: the scene would never change.
+        print(f"cell: --sim replaces the camera's `driver: replay` ({s.camera.options.get('path')}) "
+              f"by the {cfg.camera.model} twin; for perception on the recording run `cell detect "
+              f"--config {args.config} --frames {s.camera.options.get('path')} --out DIR`",
+              file=sys.stderr)
     out = Path(args.out or f"runs/{Path(args.config).stem}-scenario{opts.scenario}-seed{opts.seed}")
     out.mkdir(parents=True, exist_ok=True)
     _setup_logging(out)

@@ -144,3 +144,19 @@ def test_a_frame_perception_refuses_gets_an_error_row_and_the_next_goes_on(recor
     rc, rows, err = detect(capsys, "--frames", rec, "--out", tmp_path / "o", "--json")
     assert rc == EXIT_FAILED and "refused 1 frame(s)" in err
     assert "error" in rows[0] and rows[1]["grasp"] is not None
+
+
+def test_cell_run_sim_says_it_replaces_a_replay_camera_by_the_twin(recording, tmp_path, capsys):
+    text = (CONFIGS / "system2.yaml").read_text().replace(
+        "  driver: realsense\n  options: {serial: \"\"}",
+        f"  driver: replay\n  options: {{path: {recording}}}")
+    assert "driver: replay" in text
+    config = tmp_path / "replay.yaml"
+    text = text.replace("../models/boxes/policy.pt", str(CONFIGS.parent / "models/boxes/policy.pt"))
+    config.write_text(text.replace("name: ", f"models_dir: {CONFIGS}\nname: ", 1))
+    rc = main(["run", "--config", str(config), "--sim", "--max-cycles", "1", "--speed", "inf",
+               "--control", "127.0.0.1:0", "--out", str(tmp_path / "run")])
+    cap = capsys.readouterr()
+    err = cap.err
+    assert rc == EXIT_OK, cap.out + err
+    assert f"replaces the camera's `driver: replay` ({recording})" in err and "cell detect" in err
