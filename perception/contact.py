@@ -549,26 +549,39 @@ def planar_share(p: np.ndarray, params: PerceptionParams) -> float:
     return planar / max(len(p), 1)
 
 
+def block_row_segments(p: np.ndarray, geometric: np.ndarray, seen_sizes_m: np.ndarray,
+                       params: PerceptionParams) -> list[int]:
+    """The geometric segments that can be seen blocks in a row: their outline
+    (`is_block_row`, tolerance `contact_footprint_tol_m`) and their faces (`planar_share`
+    ≥ `contact_row_min_planar`: a can lying down has a block row's outline, not its
+    faces). Only these may be cut by the offsets (`_gated_offset_split`)."""
+    rows = []
+    for g in np.unique(geometric):
+        members = np.flatnonzero(geometric == g)
+        if (len(members) >= 2 * params.contact_min_part_points
+                and is_block_row(p[members], seen_sizes_m, params.contact_footprint_tol_m,
+                                 params.contact_row_min_fill)
+                and planar_share(p[members], params) >= params.contact_row_min_planar):
+            rows.append(int(g))
+    return rows
+
+
 def _gated_offset_split(p: np.ndarray, geometric: np.ndarray, with_offsets: np.ndarray,
-                        seen_sizes_m: np.ndarray, params: PerceptionParams) -> np.ndarray:
+                        rows: list[int], params: PerceptionParams) -> np.ndarray:
     """Offsets are a closed-set cue: the network was trained to point at the centres of
     seen blocks only, and on an unseen object (a mug, a snack box) they point at several
     block-sized "centres". So a geometric segment is cut by its offsets only where it can
-    be seen blocks in a row: its outline (`is_block_row`, tolerance
-    `contact_footprint_tol_m`) and its faces (`planar_share` ≥ `contact_row_min_planar`:
-    a can lying down has a block row's outline, not its faces). The
-    pieces' own outlines are no test: the offsets place the seam only roughly."""
+    be seen blocks in a row (`rows`, from `block_row_segments`), into the pieces of at
+    least `contact_min_part_points` the offsets give it. The pieces' own outlines are no
+    test: the offsets place the seam only roughly."""
     out = geometric.copy()
     next_label = int(geometric.max()) + 1
-    for g in np.unique(geometric):
+    for g in rows:
         members = np.flatnonzero(geometric == g)
         sub = with_offsets[members]
         pieces, counts = np.unique(sub, return_counts=True)
         big = pieces[counts >= params.contact_min_part_points]
-        if (len(big) < 2
-                or not is_block_row(p[members], seen_sizes_m, params.contact_footprint_tol_m,
-                                    params.contact_row_min_fill)
-                or planar_share(p[members], params) < params.contact_row_min_planar):
+        if len(big) < 2:
             continue
         # Small pieces (seam strips) join their nearest big piece.
         sub = _fill_from_nearest(p[members], np.where(np.isin(sub, big), sub, -1))
@@ -789,10 +802,14 @@ def cdrgp_cluster(p: np.ndarray, offset_m: np.ndarray | None, params: Perception
         local = position[members]
         colour = None if chroma is None else chroma[members]
         seg = split_touching(p[members], normals[local], curvature[local], None, params, colour)
-        if offset_m is not None and len(seen):
+        # The split by offsets (mean shift: most of the clustering time on a real frame)
+        # only where a segment could be cut by it.
+        rows = block_row_segments(p[members], seg, seen, params) if offset_m is not None \
+            and len(seen) else []
+        if rows:
             cut = split_touching(p[members], normals[local], curvature[local], offset_m[members],
                                  params, colour)
-            seg = _gated_offset_split(p[members], seg, cut, seen, params)
+            seg = _gated_offset_split(p[members], seg, cut, rows, params)
         if table is not None:
             height = table.height_above(p[members])
             seg = split_stacks(p[members], normals[local], curvature[local], height, seg, params)
