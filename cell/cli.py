@@ -460,7 +460,17 @@ def cmd_bench_perception(args) -> int:
     system = _system_for(args.camera)
     if system is None:
         return EXIT_CONFIG
-    result = bench_perception(system, args.method, args.frames, checkpoint=args.checkpoint)
+    if args.recording_config and _config_invalid(args.recording_config):
+        return EXIT_CONFIG
+    from hal.errors import DeviceError
+
+    try:
+        result = bench_perception(system, args.method, args.frames, checkpoint=args.checkpoint,
+                                  recording=Path(args.recording) if args.recording else None,
+                                  recording_cfg=args.recording_config)
+    except (DeviceError, ValueError) as exc:
+        print(f"cell bench perception: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return EXIT_OK
 
@@ -596,7 +606,12 @@ def build_parser() -> argparse.ArgumentParser:
     bs.set_defaults(func=cmd_bench)
     bp = bsub.add_parser("perception", help="per-stage perception timings (p50/p95 ms)")
     _detector_args(bp)
-    bp.add_argument("--frames", type=int, default=12)
+    bp.add_argument("--frames", type=int, default=12, help="twin frames (and at most this many "
+                    "of --recording)")
+    bp.add_argument("--recording", metavar="DIR|X.db3", help="also time these recorded frames "
+                    "(e.g. real-size ones) in the same run, and their ratio to the twin frames")
+    bp.add_argument("--recording-config", metavar="F", help="system file posing the recording "
+                    "(default: the --camera system; `cell calibrate-table` writes one)")
     bp.add_argument("--json", action="store_true", help="one-line JSON")
     bp.set_defaults(func=cmd_bench_perception)
     bc = bsub.add_parser("control", help="latency from an `estop` request to the arm twin at rest "

@@ -84,10 +84,38 @@ def _override_problem(err: dict) -> str:
     return f"{where}: {err['msg']}"
 
 
+def _timed_detect(detector, frame, T_base_cam: np.ndarray, area, stages: dict) -> None:
+    """Deproject + detect one frame; its per-stage wall times (ms) and the pick area's
+    voxel count appended to `stages`."""
+    from perception.baseline import crop_cloud, voxel_downsample
+
+    k = frame.intrinsics
+    t0 = time.perf_counter()
+    cloud = frame_to_cloud(frame.depth_m, frame.K, T_base_cam, frame.color,
+                           size_px=(k.width_px, k.height_px))
+    t1 = time.perf_counter()
+    detector.detect(cloud, area.min_m, area.max_m)
+    t2 = time.perf_counter()
+    timings = {"deproject": (t1 - t0) * 1e3, **getattr(detector, "last_timings_ms", {}),
+               "total": (t2 - t0) * 1e3}
+    for name, v in timings.items():
+        stages.setdefault(name, []).append(v)
+    p, idx = crop_cloud(cloud, area.min_m, area.max_m)
+    stages.setdefault("voxels", []).append(len(voxel_downsample(p[idx], detector.params.voxel_size_m)[0]))
+
+
+def _percentiles(stages: dict) -> dict:
+    return {k: {"p50": round(float(np.percentile(v, 50)), 1), "p95": round(float(np.percentile(v, 95)), 1)}
+            for k, v in stages.items() if k != "voxels"}
+
+
 def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: int = TEST_SEED,
-                     checkpoint: str | None = None) -> dict:
+                     checkpoint: str | None = None, recording: Path | None = None,
+                     recording_cfg: Path | None = None) -> dict:
     """p50/p95 wall time per perception stage over fixed camera-twin frames of scenarios
-    1–6 (full-resolution depth → instances)."""
+    1–6 (full-resolution depth → instances); with `recording`, also over its frames (at
+    most n_frames, posed by `recording_cfg`, default the same system), timed in the same
+    run with the same detector settings, and the ratio of their p50 totals."""
     from simulators.camera_twin import SimCamera
     from simulators.context import SimContext
     from simulators.scenarios import make_world
@@ -102,23 +130,30 @@ def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: in
         world = make_world(1 + i % 6, seed + i)
         with SimCamera(camera_spec_of(cfg), T_base_cam, {}, SimContext(world, seed=seed + i)) as cam:
             frame = cam.capture()
-        k = frame.intrinsics
-        t0 = time.perf_counter()
-        cloud = frame_to_cloud(frame.depth_m, frame.K, T_base_cam, frame.color,
-                               size_px=(k.width_px, k.height_px))
-        t1 = time.perf_counter()
-        detector.detect(cloud, area.min_m, area.max_m)
-        t2 = time.perf_counter()
-        timings = {"deproject": (t1 - t0) * 1e3, **getattr(detector, "last_timings_ms", {}),
-                   "total": (t2 - t0) * 1e3}
-        for k, v in timings.items():
-            stages.setdefault(k, []).append(v)
-    return {
+        _timed_detect(detector, frame, T_base_cam, area, stages)
+    out = {
         "method": method or cfg.system.perception.method, "camera": cfg.camera.model,
-        "frames": n_frames,
-        "stages_ms": {k: {"p50": round(float(np.percentile(v, 50)), 1),
-                          "p95": round(float(np.percentile(v, 95)), 1)} for k, v in stages.items()},
+        "frames": n_frames, "voxels_p50": int(np.median(stages["voxels"])),
+        "stages_ms": _percentiles(stages),
     }
+    if recording is not None:
+        from hal.cameras.recording import read_recording
+
+        rec_cfg = load_system(recording_cfg) if recording_cfg is not None else cfg
+        rec_area, rec_T = pick_area_of(rec_cfg), T_base_cam_of(rec_cfg)
+        rec: dict[str, list[float]] = {}
+        frames = read_recording(recording, rec_T)
+        try:
+            for i, frame in zip(range(n_frames), frames):
+                _timed_detect(detector, frame, rec_T, rec_area, rec)
+        finally:
+            frames.close()
+        if not rec:
+            raise ValueError(f"{recording} holds no frames")
+        out["recording"] = {"path": str(recording), "frames": len(rec["total"]),
+                            "voxels_p50": int(np.median(rec["voxels"])), "stages_ms": _percentiles(rec)}
+        out["total_ratio"] = round(float(np.median(rec["total"]) / np.median(stages["total"])), 2)
+    return out
 
 
 def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes: int,

@@ -160,3 +160,19 @@ def test_cell_run_sim_says_it_replaces_a_replay_camera_by_the_twin(recording, tm
     err = cap.err
     assert rc == EXIT_OK, cap.out + err
     assert f"replaces the camera's `driver: replay` ({recording})" in err and "cell detect" in err
+
+
+def test_bench_perception_times_a_recording_beside_the_twin_frames(recording, capsys):
+    rc = main(["bench", "perception", "--camera", SYSTEM2, "--frames", "1", "--recording",
+               str(recording), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == EXIT_OK
+    rec = out["recording"]
+    assert rec["frames"] == 1 and rec["voxels_p50"] > 1000 and out["voxels_p50"] > 1000
+    for stages in (out["stages_ms"], rec["stages_ms"]):
+        assert {"deproject", "network", "clustering", "total"} <= set(stages)
+    assert out["total_ratio"] == pytest.approx(rec["stages_ms"]["total"]["p50"]
+                                               / out["stages_ms"]["total"]["p50"], abs=0.01)
+    rc = main(["bench", "perception", "--camera", SYSTEM2, "--frames", "1", "--recording",
+               str(recording / "nothing")])
+    assert rc == EXIT_FAILED and "not a recording" in capsys.readouterr().err
