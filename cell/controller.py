@@ -33,6 +33,7 @@ import numpy as np
 
 from cell.config import SystemConfig
 from cell.machine import ACTIVE, PAUSABLE, State, attach_machine
+from cell.place import place_pose, tool_down_pose
 from cell.prefetch import Prefetch, Prefetched
 from cell.wiring import Devices, T_base_cam_of, gripper_geometry_of, pick_area_of
 from hal.base import ArmState, Frame
@@ -58,15 +59,6 @@ log = logging.getLogger("cell")
 # (MuJoCo, System I scenario 4 seed 0: the 200 mm can, 0.10 m reach, showed at the edge of
 # the pick area in the carry's frame with no margin).
 HELD_MARGIN_M = 0.04
-
-
-def tool_down_pose(xyz: np.ndarray, yaw_rad: float) -> np.ndarray:
-    """T_base_tcp with the tool z axis pointing down and jaws closing along Rz(yaw)·x."""
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    T = np.eye(4)
-    T[:3, :3] = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])  # Rz(yaw)·diag(1,-1,-1)
-    T[:3, 3] = xyz
-    return T
 
 
 @dataclass
@@ -812,10 +804,24 @@ class CellController:
             return "slipped"
         return "lifted"
 
+    def _place_target(self) -> tuple[np.ndarray, np.ndarray]:
+        """(T_place, q_place): the drop spot and wrist yaw for the held object
+        (cell.place), else place.xyz at place.yaw_rad where the arm cannot reach those."""
+        place, q = self.cfg.system.place, self.dev.arm.get_joint_positions()
+        inst = next((i for i in self.instances if i.instance_id == self.grasp.instance_id), None)
+        held = self.cloud.p_base[inst.point_idx] if inst is not None else np.zeros((0, 3))
+        T_place = place_pose(held, self.grasp.T_base_tcp, place.xyz, place.yaw_rad, place.bin_min,
+                             place.bin_max, place.spread_m, self.objects_picked)
+        plain = tool_down_pose(np.asarray(place.xyz, dtype=float), place.yaw_rad)
+        if not np.allclose(T_place, plain) and self.dev.safety.check_pose(T_place) is None:
+            try:
+                return T_place, self._ik(T_place, q)
+            except MotionError as exc:
+                log.info("letting go at place.xyz: the drop spot is out of reach (%s)", exc)
+        return plain, self._ik(plain, q)
+
     def _place(self) -> str:
-        place = self.cfg.system.place
-        T_place = tool_down_pose(np.asarray(place.xyz, dtype=float), place.yaw_rad)
-        q_place = self._ik(T_place, self.dev.arm.get_joint_positions())
+        _, q_place = self._place_target()
         carry = self._joint_move(q_place, "to_place")
         self._start_prefetch(carry, self.held_radius_m)
         self._execute([carry])

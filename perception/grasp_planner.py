@@ -816,11 +816,18 @@ def join_loose(p: np.ndarray, label: np.ndarray, target: int, radius_m: float) -
     voxels inside or along an object that its proposal missed (mask edges, a side face
     split off as a fragment below N_θ) would otherwise block every grasp of it as
     "unassigned points between the jaws"."""
-    loose, own = np.flatnonzero(label < 0), label == target
-    if not len(loose) or not np.any(own):
+    own = label == target
+    if not np.any(own):
+        return label
+    # Only points within radius_m of the target's bounding box can join it, and only
+    # other instances' points within 2 radius_m can be nearer to those.
+    lo, hi = p[own].min(axis=0), p[own].max(axis=0)
+    near = np.all((p >= lo - radius_m) & (p <= hi + radius_m), axis=1)
+    loose = np.flatnonzero(near & (label < 0))
+    if not len(loose):
         return label
     d_own = cKDTree(p[own]).query(p[loose], distance_upper_bound=radius_m)[0]
-    others = (label >= 0) & ~own
+    others = np.all((p >= lo - 2 * radius_m) & (p <= hi + 2 * radius_m), axis=1) & (label >= 0) & ~own
     d_other = (cKDTree(p[others]).query(p[loose], distance_upper_bound=radius_m)[0]
                if np.any(others) else np.full(len(loose), np.inf))
     out = label.copy()

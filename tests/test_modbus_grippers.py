@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cell.config import load_system
-from cell.controller import tool_down_pose
+from cell.place import tool_down_pose
 from cell.wiring import gripper_spec_of
 from hal.errors import ConnectionLost, DeviceFault, DeviceTimeout, ProtocolError
 from hal.grippers.dh import DHGripper

@@ -1,0 +1,59 @@
+"""Where the held object is let go (cell.place): drop spots in turn, the wrist turned for
+an object that would not fit the bin at the configured yaw."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cell.place import MIN_WALL_MARGIN_M, place_pose, tool_down_pose, wall_margin_m
+
+XYZ = np.array([0.25, -0.42, 0.18])
+BIN_MIN, BIN_MAX = np.array([0.145, -0.525, -0.05]), np.array([0.355, -0.315, 0.30])  # 210 mm
+
+
+def held_bar(length_m: float, width_m: float, yaw: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """Points of a bar lying on the table, grasped across its width at its middle
+    (its length along the jaws), and that grasp's pose."""
+    T_grasp = tool_down_pose(np.array([0.5, 0.1, 0.03]), yaw)
+    u, v = np.meshgrid(np.linspace(-width_m / 2, width_m / 2, 5),
+                       np.linspace(-length_m / 2, length_m / 2, 21))
+    local = np.column_stack([u.ravel(), v.ravel(), np.zeros(u.size)])  # tool x across, y along
+    return local @ T_grasp[:3, :3].T + T_grasp[:3, 3], T_grasp
+
+
+def test_drop_spots_take_turns_around_the_place_and_keep_its_yaw():
+    held, T_grasp = held_bar(0.05, 0.025)
+    spots = [place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, 0.04, n) for n in range(5)]
+    xy = np.array([T[:2, 3] for T in spots])
+    np.testing.assert_allclose(np.abs(xy[:4] - XYZ[:2]), 0.04)
+    assert len({tuple(p) for p in np.round(xy[:4], 4)}) == 4  # four corners, then again
+    np.testing.assert_allclose(xy[4], xy[0])
+    assert all(np.allclose(T[:3, :3], tool_down_pose(XYZ, 0.0)[:3, :3]) for T in spots)
+    plain = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, 0.0, 3)
+    np.testing.assert_allclose(plain, tool_down_pose(XYZ, 0.0))  # spread 0: at xyz
+
+
+def test_an_object_longer_than_the_bin_is_wide_goes_in_along_a_diagonal():
+    """A 200 mm can held across its middle: along the bin's side it would stand within
+    5 mm of both walls (it bridged them and rolled off in MuJoCo); turned 45°, it fits."""
+    held, T_grasp = held_bar(0.20, 0.05)
+    straight = tool_down_pose(XYZ, 0.0)
+    T_tcp_base = np.linalg.inv(T_grasp)
+    held_tcp = held @ T_tcp_base[:3, :3].T + T_tcp_base[:3, 3]
+    assert wall_margin_m(held_tcp, straight, BIN_MIN, BIN_MAX) < MIN_WALL_MARGIN_M
+    T = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, 0.04, 0)
+    yaw = math.atan2(T[1, 0], T[0, 0])
+    assert abs(abs(yaw) - math.pi / 4) < 1e-9
+    np.testing.assert_allclose(T[:2, 3], XYZ[:2])  # no room off the middle: at xyz
+    assert wall_margin_m(held_tcp, T, BIN_MIN, BIN_MAX) > 0.0
+
+
+@pytest.mark.parametrize("spread_m", [0.0, 0.04])
+def test_a_spot_the_object_fits_at_is_kept(spread_m):
+    held, T_grasp = held_bar(0.08, 0.06)
+    T = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, spread_m, 1)
+    T_tcp_base = np.linalg.inv(T_grasp)
+    held_tcp = held @ T_tcp_base[:3, :3].T + T_tcp_base[:3, 3]
+    assert wall_margin_m(held_tcp, T, BIN_MIN, BIN_MAX) >= MIN_WALL_MARGIN_M
+    np.testing.assert_allclose(np.abs(T[:2, 3] - XYZ[:2]), spread_m)
