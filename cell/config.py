@@ -284,9 +284,6 @@ class PlaceCfg(Strict):
     yaw_rad: Annotated[float, Field(ge=-2 * math.pi, le=2 * math.pi)] = 0.0
     bin_min: Point3  # the bin's inside: a held object is let go within these walls
     bin_max: Point3
-    # Drop spots on a square of ±spread_m around xyz, in turn (cell.place): no pile grows
-    # under one spot. 0: always at xyz.
-    spread_m: Annotated[float, Field(ge=0.0, le=0.5)] = 0.0
 
     @model_validator(mode="after")
     def _bin_ordered(self):

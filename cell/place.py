@@ -1,18 +1,16 @@
 """Where over the bin the held object is let go: the place pose of each cycle.
 
-Two small stages, from the held object's points as seen before the grasp (so in the
-gripper's frame, as it hangs in the jaws) and the bin's inner box (`place.bin_min` /
-`bin_max`):
+From the held object's points as seen before the grasp (so in the gripper's frame, as it
+hangs in the jaws) and the bin's inner box (`place.bin_min` / `bin_max`):
 
-    `drop_spot`   spots on a square of ±place.spread_m around place.xyz, in turn, so that
-                  the objects do not pile up under one spot (a pile under the TCP reached
-                  the wall tops in MuJoCo, and the next object bounced out over them)
     `place_yaw`   the wrist turned by 45° or 90° when the held object would come nearer
-                  than MIN_WALL_MARGIN_M to the walls at place.yaw_rad: a can longer than
-                  the bin is wide goes in along its diagonal (MuJoCo scenario 4: it bridged
-                  the walls and rolled off)
+                  than MIN_WALL_MARGIN_M to the walls at place.yaw_rad: a can as long as
+                  the bin is wide goes in along its diagonal (MuJoCo, System I scenario 4
+                  seed 0: at place.yaw_rad it bridged the walls and rolled out)
 
-A spot the object does not fit at at any yaw falls back to place.xyz itself.
+Measured and left out: drop spots taking turns 4 cm off the middle (so that no pile grows
+under one spot) let more objects bounce out over the nearer wall than it saved (MuJoCo,
+nine episodes that had lost an object: 4 of them lost one more, 1 recovered).
 """
 
 from __future__ import annotations
@@ -23,7 +21,6 @@ import numpy as np
 
 MIN_WALL_MARGIN_M = 0.01
 YAW_STEPS_RAD = (0.0, math.pi / 4, -math.pi / 4, math.pi / 2)
-SPOTS = ((1, 1), (-1, -1), (1, -1), (-1, 1))  # alternate corners: consecutive drops apart
 
 
 def tool_down_pose(xyz: np.ndarray, yaw_rad: float) -> np.ndarray:
@@ -43,11 +40,6 @@ def wall_margin_m(held_tcp: np.ndarray, T_place: np.ndarray, bin_min: np.ndarray
     return float(min(np.min(xy - bin_min[:2]), np.min(bin_max[:2] - xy)))
 
 
-def drop_spot(xyz: np.ndarray, spread_m: float, n_placed: int) -> np.ndarray:
-    sx, sy = SPOTS[n_placed % len(SPOTS)]
-    return np.asarray(xyz, dtype=float) + spread_m * np.array([sx, sy, 0.0])
-
-
 def place_yaw(held_tcp: np.ndarray, xyz: np.ndarray, yaw_rad: float, bin_min: np.ndarray,
               bin_max: np.ndarray) -> tuple[float, float]:
     """(yaw, wall margin): place.yaw_rad if the object keeps MIN_WALL_MARGIN_M there, else
@@ -61,20 +53,13 @@ def place_yaw(held_tcp: np.ndarray, xyz: np.ndarray, yaw_rad: float, bin_min: np
 
 
 def place_pose(held_base: np.ndarray, T_base_grasp: np.ndarray, xyz: np.ndarray,
-               yaw_rad: float, bin_min: np.ndarray, bin_max: np.ndarray, spread_m: float,
-               n_placed: int) -> np.ndarray:
-    """T_base_tcp to let go at: `held_base` (N, 3) the object's points seen before the
-    grasp at T_base_grasp (empty: place.xyz, place.yaw_rad)."""
-    bin_min, bin_max = np.asarray(bin_min, float), np.asarray(bin_max, float)
+               yaw_rad: float, bin_min: np.ndarray, bin_max: np.ndarray) -> np.ndarray:
+    """T_base_tcp to let go at, over place.xyz: `held_base` (N, 3) the object's points
+    seen before the grasp at T_base_grasp (empty: at place.yaw_rad)."""
+    xyz = np.asarray(xyz, dtype=float)
     if len(held_base) == 0:
-        return tool_down_pose(np.asarray(xyz, float), yaw_rad)
+        return tool_down_pose(xyz, yaw_rad)
     T_tcp_base = np.linalg.inv(T_base_grasp)
     held_tcp = held_base @ T_tcp_base[:3, :3].T + T_tcp_base[:3, 3]
-    spot = drop_spot(xyz, spread_m, n_placed)
-    yaw, margin = place_yaw(held_tcp, spot, yaw_rad, bin_min, bin_max)
-    if margin < MIN_WALL_MARGIN_M and spread_m > 0:
-        centre_yaw, centre_margin = place_yaw(held_tcp, np.asarray(xyz, float), yaw_rad,
-                                              bin_min, bin_max)
-        if centre_margin > margin:
-            return tool_down_pose(np.asarray(xyz, float), centre_yaw)
-    return tool_down_pose(spot, yaw)
+    yaw, _ = place_yaw(held_tcp, xyz, yaw_rad, np.asarray(bin_min, float), np.asarray(bin_max, float))
+    return tool_down_pose(xyz, yaw)

@@ -1,10 +1,9 @@
-"""Where the held object is let go (cell.place): drop spots in turn, the wrist turned for
-an object that would not fit the bin at the configured yaw."""
+"""Where the held object is let go (cell.place): the wrist turned for an object that would
+not fit the bin at the configured yaw."""
 
 import math
 
 import numpy as np
-import pytest
 
 from cell.place import MIN_WALL_MARGIN_M, place_pose, tool_down_pose, wall_margin_m
 
@@ -22,18 +21,6 @@ def held_bar(length_m: float, width_m: float, yaw: float = 0.3) -> tuple[np.ndar
     return local @ T_grasp[:3, :3].T + T_grasp[:3, 3], T_grasp
 
 
-def test_drop_spots_take_turns_around_the_place_and_keep_its_yaw():
-    held, T_grasp = held_bar(0.05, 0.025)
-    spots = [place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, 0.04, n) for n in range(5)]
-    xy = np.array([T[:2, 3] for T in spots])
-    np.testing.assert_allclose(np.abs(xy[:4] - XYZ[:2]), 0.04)
-    assert len({tuple(p) for p in np.round(xy[:4], 4)}) == 4  # four corners, then again
-    np.testing.assert_allclose(xy[4], xy[0])
-    assert all(np.allclose(T[:3, :3], tool_down_pose(XYZ, 0.0)[:3, :3]) for T in spots)
-    plain = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, 0.0, 3)
-    np.testing.assert_allclose(plain, tool_down_pose(XYZ, 0.0))  # spread 0: at xyz
-
-
 def test_an_object_longer_than_the_bin_is_wide_goes_in_along_a_diagonal():
     """A 200 mm can held across its middle: along the bin's side it would stand within
     5 mm of both walls (it bridged them and rolled off in MuJoCo); turned 45°, it fits."""
@@ -42,18 +29,16 @@ def test_an_object_longer_than_the_bin_is_wide_goes_in_along_a_diagonal():
     T_tcp_base = np.linalg.inv(T_grasp)
     held_tcp = held @ T_tcp_base[:3, :3].T + T_tcp_base[:3, 3]
     assert wall_margin_m(held_tcp, straight, BIN_MIN, BIN_MAX) < MIN_WALL_MARGIN_M
-    T = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, 0.04, 0)
+    T = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX)
     yaw = math.atan2(T[1, 0], T[0, 0])
     assert abs(abs(yaw) - math.pi / 4) < 1e-9
-    np.testing.assert_allclose(T[:2, 3], XYZ[:2])  # no room off the middle: at xyz
+    np.testing.assert_allclose(T[:3, 3], XYZ)
     assert wall_margin_m(held_tcp, T, BIN_MIN, BIN_MAX) > 0.0
 
 
-@pytest.mark.parametrize("spread_m", [0.0, 0.04])
-def test_a_spot_the_object_fits_at_is_kept(spread_m):
+def test_an_object_that_fits_keeps_the_configured_yaw():
     held, T_grasp = held_bar(0.08, 0.06)
-    T = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, spread_m, 1)
-    T_tcp_base = np.linalg.inv(T_grasp)
-    held_tcp = held @ T_tcp_base[:3, :3].T + T_tcp_base[:3, 3]
-    assert wall_margin_m(held_tcp, T, BIN_MIN, BIN_MAX) >= MIN_WALL_MARGIN_M
-    np.testing.assert_allclose(np.abs(T[:2, 3] - XYZ[:2]), spread_m)
+    np.testing.assert_allclose(place_pose(held, T_grasp, XYZ, 0.2, BIN_MIN, BIN_MAX),
+                               tool_down_pose(XYZ, 0.2))
+    np.testing.assert_allclose(place_pose(np.zeros((0, 3)), T_grasp, XYZ, 0.2, BIN_MIN, BIN_MAX),
+                               tool_down_pose(XYZ, 0.2))  # nothing seen of it: as configured
