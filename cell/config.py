@@ -284,6 +284,9 @@ class PlaceCfg(Strict):
     yaw_rad: Annotated[float, Field(ge=-2 * math.pi, le=2 * math.pi)] = 0.0
     bin_min: Point3  # the bin's inside: a held object is let go within these walls
     bin_max: Point3
+    # Height of the bin's wall tops: the held object is let go with its lowest point a
+    # little above them (lower than xyz when it hangs short; cell.place); null: at xyz.
+    rim_z_m: Annotated[float, Field(allow_inf_nan=False)] | None = None
 
     @model_validator(mode="after")
     def _bin_ordered(self):
@@ -388,6 +391,10 @@ class SystemFile(Strict):
         p, w, a = self.place.xyz, self.workspace, self.pick_area
         if not all(lo <= v <= hi for v, lo, hi in zip(p, w.min, w.max)):
             raise ValueError(f"place.xyz {p} lies outside the workspace box {w.min}..{w.max}")
+        rim = self.place.rim_z_m
+        if rim is not None and not w.min[2] <= rim < p[2]:
+            raise ValueError(f"place.rim_z_m {rim} must lie between the workspace's floor "
+                             f"{w.min[2]} and place.xyz's height {p[2]}")
         if not all(wl <= al and ah <= wh for al, ah, wl, wh in zip(a.min, a.max, w.min, w.max)):
             raise ValueError(f"pick_area {a.min}..{a.max} must lie inside the workspace box {w.min}..{w.max}")
         return self

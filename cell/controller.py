@@ -805,19 +805,20 @@ class CellController:
         return "lifted"
 
     def _place_target(self) -> tuple[np.ndarray, np.ndarray]:
-        """(T_place, q_place): place.xyz with the wrist yaw for the held object
-        (cell.place), else at place.yaw_rad where the arm cannot reach that."""
+        """(T_place, q_place): over place.xyz, as low and with the wrist turned as the held
+        object needs (cell.place); place.xyz at place.yaw_rad where the arm cannot reach
+        that."""
         place, q = self.cfg.system.place, self.dev.arm.get_joint_positions()
         inst = next((i for i in self.instances if i.instance_id == self.grasp.instance_id), None)
         held = self.cloud.p_base[inst.point_idx] if inst is not None else np.zeros((0, 3))
         T_place = place_pose(held, self.grasp.T_base_tcp, place.xyz, place.yaw_rad, place.bin_min,
-                             place.bin_max)
+                             place.bin_max, place.rim_z_m)
         plain = tool_down_pose(np.asarray(place.xyz, dtype=float), place.yaw_rad)
         if not np.allclose(T_place, plain) and self.dev.safety.check_pose(T_place) is None:
             try:
                 return T_place, self._ik(T_place, q)
             except MotionError as exc:
-                log.info("letting go at place.yaw_rad: the turned wrist is out of reach (%s)", exc)
+                log.info("letting go at place.xyz: the lowered or turned pose is out of reach (%s)", exc)
         return plain, self._ik(plain, q)
 
     def _place(self) -> str:

@@ -8,6 +8,12 @@ hangs in the jaws) and the bin's inner box (`place.bin_min` / `bin_max`):
                   the bin is wide goes in along its diagonal (MuJoCo, System I scenario 4
                   seed 0: at place.yaw_rad it bridged the walls and rolled out)
 
+    `release_z`   with place.rim_z_m (the bin's wall tops), the TCP comes down from
+                  place.xyz until the held object's lowest seen point is RIM_CLEARANCE_M
+                  above the rim: an object that hangs short is let go low, not 10 cm above
+                  the floor (MuJoCo, System I scenarios 2 and 4 seed 2: a prism bounced
+                  off the pile and out over a wall, a can rolled out; both stay in)
+
 Measured and left out: drop spots taking turns 4 cm off the middle (so that no pile grows
 under one spot) let more objects bounce out over the nearer wall than it saved (MuJoCo,
 nine episodes that had lost an object: 4 of them lost one more, 1 recovered).
@@ -20,6 +26,7 @@ import math
 import numpy as np
 
 MIN_WALL_MARGIN_M = 0.01
+RIM_CLEARANCE_M = 0.03
 YAW_STEPS_RAD = (0.0, math.pi / 4, -math.pi / 4, math.pi / 2)
 
 
@@ -52,14 +59,24 @@ def place_yaw(held_tcp: np.ndarray, xyz: np.ndarray, yaw_rad: float, bin_min: np
     return yaw, margin
 
 
+def release_z(xyz_z: float, hang_m: float, rim_z_m: float | None) -> float:
+    """TCP height to let go at: place.xyz's, or lower, down to the held object's lowest
+    point RIM_CLEARANCE_M above the rim (`hang_m` below the TCP)."""
+    if rim_z_m is None:
+        return xyz_z
+    return min(xyz_z, rim_z_m + max(hang_m, 0.0) + RIM_CLEARANCE_M)
+
+
 def place_pose(held_base: np.ndarray, T_base_grasp: np.ndarray, xyz: np.ndarray,
-               yaw_rad: float, bin_min: np.ndarray, bin_max: np.ndarray) -> np.ndarray:
+               yaw_rad: float, bin_min: np.ndarray, bin_max: np.ndarray,
+               rim_z_m: float | None = None) -> np.ndarray:
     """T_base_tcp to let go at, over place.xyz: `held_base` (N, 3) the object's points
-    seen before the grasp at T_base_grasp (empty: at place.yaw_rad)."""
+    seen before the grasp at T_base_grasp (empty: at place.xyz and place.yaw_rad)."""
     xyz = np.asarray(xyz, dtype=float)
     if len(held_base) == 0:
         return tool_down_pose(xyz, yaw_rad)
     T_tcp_base = np.linalg.inv(T_base_grasp)
-    held_tcp = held_base @ T_tcp_base[:3, :3].T + T_tcp_base[:3, 3]
+    held_tcp = held_base @ T_tcp_base[:3, :3].T + T_tcp_base[:3, 3]  # tool z points down
     yaw, _ = place_yaw(held_tcp, xyz, yaw_rad, np.asarray(bin_min, float), np.asarray(bin_max, float))
-    return tool_down_pose(xyz, yaw)
+    return tool_down_pose(np.array([xyz[0], xyz[1], release_z(xyz[2], float(held_tcp[:, 2].max()),
+                                                               rim_z_m)]), yaw)

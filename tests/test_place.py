@@ -4,8 +4,9 @@ not fit the bin at the configured yaw."""
 import math
 
 import numpy as np
+import pytest
 
-from cell.place import MIN_WALL_MARGIN_M, place_pose, tool_down_pose, wall_margin_m
+from cell.place import MIN_WALL_MARGIN_M, RIM_CLEARANCE_M, place_pose, tool_down_pose, wall_margin_m
 
 XYZ = np.array([0.25, -0.42, 0.18])
 BIN_MIN, BIN_MAX = np.array([0.145, -0.525, -0.05]), np.array([0.355, -0.315, 0.30])  # 210 mm
@@ -42,3 +43,13 @@ def test_an_object_that_fits_keeps_the_configured_yaw():
                                tool_down_pose(XYZ, 0.2))
     np.testing.assert_allclose(place_pose(np.zeros((0, 3)), T_grasp, XYZ, 0.2, BIN_MIN, BIN_MAX),
                                tool_down_pose(XYZ, 0.2))  # nothing seen of it: as configured
+
+
+def test_an_object_that_hangs_short_is_let_go_just_above_the_rim():
+    held, T_grasp = held_bar(0.05, 0.025)  # points at the TCP's height: it hangs 0 below it
+    T = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, rim_z_m=0.06)
+    assert T[2, 3] == pytest.approx(0.06 + RIM_CLEARANCE_M)
+    tall = held.copy()
+    tall[:, 2] -= 0.15  # its lowest points 15 cm below the TCP: already high enough at xyz
+    assert place_pose(tall, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, rim_z_m=0.06)[2, 3] == XYZ[2]
+    assert place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX)[2, 3] == XYZ[2]  # no rim given
