@@ -804,31 +804,40 @@ class CellController:
             return "slipped"
         return "lifted"
 
-    def _place_target(self) -> tuple[np.ndarray, np.ndarray]:
-        """(T_place, q_place): over place.xyz, as low and with the wrist turned as the held
-        object needs (cell.place); place.xyz at place.yaw_rad where the arm cannot reach
-        that."""
+    def _place_target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(T_place, q_place, T_release): over place.xyz with the wrist turned as the held
+        object needs, and where to come down to before letting go (None: let go there;
+        cell.place); place.xyz at place.yaw_rad where the arm cannot reach those."""
         place, q = self.cfg.system.place, self.dev.arm.get_joint_positions()
         inst = next((i for i in self.instances if i.instance_id == self.grasp.instance_id), None)
         held = self.cloud.p_base[inst.point_idx] if inst is not None else np.zeros((0, 3))
-        T_place = place_pose(held, self.grasp.T_base_tcp, place.xyz, place.yaw_rad, place.bin_min,
-                             place.bin_max, place.rim_z_m)
-        plain = tool_down_pose(np.asarray(place.xyz, dtype=float), place.yaw_rad)
-        if not np.allclose(T_place, plain) and self.dev.safety.check_pose(T_place) is None:
+        T_place, z = place_pose(held, self.grasp.T_base_tcp, place.xyz, place.yaw_rad,
+                                place.bin_min, place.bin_max, place.rim_z_m)
+        T_release = None
+        if z < T_place[2, 3]:
+            T_release = T_place.copy()
+            T_release[2, 3] = z
+        safe = all(self.dev.safety.check_pose(T) is None for T in (T_place, T_release) if T is not None)
+        if safe:
             try:
-                return T_place, self._ik(T_place, q)
+                return T_place, self._ik(T_place, q), T_release
             except MotionError as exc:
-                log.info("letting go at place.xyz: the lowered or turned pose is out of reach (%s)", exc)
-        return plain, self._ik(plain, q)
+                log.info("letting go at place.xyz: the turned wrist is out of reach (%s)", exc)
+        plain = tool_down_pose(np.asarray(place.xyz, dtype=float), place.yaw_rad)
+        return plain, self._ik(plain, q), None
 
     def _place(self) -> str:
-        _, q_place = self._place_target()
+        T_place, q_place, T_release = self._place_target()
         carry = self._joint_move(q_place, "to_place")
         self._start_prefetch(carry, self.held_radius_m)
         self._execute([carry])
         lost = self.dev.gripper.width_m() < self.cfg.gripper.min_width_m
+        if T_release is not None and not lost:
+            self._execute([self._linear_move(q_place, T_release, "into_bin")])
         self.dev.gripper.open(timeout_s=5.0)
         self.holding = False
+        if T_release is not None and not lost:  # back up before anything moves sideways
+            self._execute([self._linear_move(self.dev.arm.get_joint_positions(), T_place, "out_of_bin")])
         if lost:  # the jaws closed on the way: the object fell out during the carry
             reason = getattr(self.dev.gripper, "last_reason", "") or "the object fell out of the jaws"
             self.rec.outcome, self.rec.reason = "dropped", f"on the way to the bin: {reason}"

@@ -8,11 +8,13 @@ hangs in the jaws) and the bin's inner box (`place.bin_min` / `bin_max`):
                   the bin is wide goes in along its diagonal (MuJoCo, System I scenario 4
                   seed 0: at place.yaw_rad it bridged the walls and rolled out)
 
-    `release_z`   with place.rim_z_m (the bin's wall tops), the TCP comes down from
-                  place.xyz until the held object's lowest seen point is RIM_CLEARANCE_M
-                  above the rim: an object that hangs short is let go low, not 10 cm above
-                  the floor (MuJoCo, System I scenarios 2 and 4 seed 2: a prism bounced
-                  off the pile and out over a wall, a can rolled out; both stay in)
+    `release_z`   with place.rim_z_m (the bin's wall tops), the arm comes straight down
+                  from place.xyz until the held object's lowest seen point is
+                  RIM_CLEARANCE_M above the rim, lets go, and rises again: an object that
+                  hangs short is let go low, not 10 cm above the floor (MuJoCo, System I
+                  scenarios 2 and 4 seed 2: a prism bounced off the pile and out over a
+                  wall, a can rolled out; both stay in). Straight down over the bin, not a
+                  lower carry: carried low, mugs and bottles hit the wall on the way in
 
 Measured and left out: drop spots taking turns 4 cm off the middle (so that no pile grows
 under one spot) let more objects bounce out over the nearer wall than it saved (MuJoCo,
@@ -69,14 +71,14 @@ def release_z(xyz_z: float, hang_m: float, rim_z_m: float | None) -> float:
 
 def place_pose(held_base: np.ndarray, T_base_grasp: np.ndarray, xyz: np.ndarray,
                yaw_rad: float, bin_min: np.ndarray, bin_max: np.ndarray,
-               rim_z_m: float | None = None) -> np.ndarray:
-    """T_base_tcp to let go at, over place.xyz: `held_base` (N, 3) the object's points
-    seen before the grasp at T_base_grasp (empty: at place.xyz and place.yaw_rad)."""
+               rim_z_m: float | None = None) -> tuple[np.ndarray, float]:
+    """(T_base_tcp over place.xyz to carry the object to, TCP height to let it go at):
+    `held_base` (N, 3) the object's points seen before the grasp at T_base_grasp (empty:
+    place.xyz at place.yaw_rad, let go there)."""
     xyz = np.asarray(xyz, dtype=float)
     if len(held_base) == 0:
-        return tool_down_pose(xyz, yaw_rad)
+        return tool_down_pose(xyz, yaw_rad), float(xyz[2])
     T_tcp_base = np.linalg.inv(T_base_grasp)
     held_tcp = held_base @ T_tcp_base[:3, :3].T + T_tcp_base[:3, 3]  # tool z points down
     yaw, _ = place_yaw(held_tcp, xyz, yaw_rad, np.asarray(bin_min, float), np.asarray(bin_max, float))
-    return tool_down_pose(np.array([xyz[0], xyz[1], release_z(xyz[2], float(held_tcp[:, 2].max()),
-                                                               rim_z_m)]), yaw)
+    return tool_down_pose(xyz, yaw), release_z(float(xyz[2]), float(held_tcp[:, 2].max()), rim_z_m)

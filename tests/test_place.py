@@ -30,7 +30,7 @@ def test_an_object_longer_than_the_bin_is_wide_goes_in_along_a_diagonal():
     T_tcp_base = np.linalg.inv(T_grasp)
     held_tcp = held @ T_tcp_base[:3, :3].T + T_tcp_base[:3, 3]
     assert wall_margin_m(held_tcp, straight, BIN_MIN, BIN_MAX) < MIN_WALL_MARGIN_M
-    T = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX)
+    T, _ = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX)
     yaw = math.atan2(T[1, 0], T[0, 0])
     assert abs(abs(yaw) - math.pi / 4) < 1e-9
     np.testing.assert_allclose(T[:3, 3], XYZ)
@@ -39,17 +39,18 @@ def test_an_object_longer_than_the_bin_is_wide_goes_in_along_a_diagonal():
 
 def test_an_object_that_fits_keeps_the_configured_yaw():
     held, T_grasp = held_bar(0.08, 0.06)
-    np.testing.assert_allclose(place_pose(held, T_grasp, XYZ, 0.2, BIN_MIN, BIN_MAX),
+    np.testing.assert_allclose(place_pose(held, T_grasp, XYZ, 0.2, BIN_MIN, BIN_MAX)[0],
                                tool_down_pose(XYZ, 0.2))
-    np.testing.assert_allclose(place_pose(np.zeros((0, 3)), T_grasp, XYZ, 0.2, BIN_MIN, BIN_MAX),
-                               tool_down_pose(XYZ, 0.2))  # nothing seen of it: as configured
+    T, z = place_pose(np.zeros((0, 3)), T_grasp, XYZ, 0.2, BIN_MIN, BIN_MAX, rim_z_m=0.06)
+    np.testing.assert_allclose(T, tool_down_pose(XYZ, 0.2))  # nothing seen of it: as configured
+    assert z == XYZ[2]
 
 
 def test_an_object_that_hangs_short_is_let_go_just_above_the_rim():
     held, T_grasp = held_bar(0.05, 0.025)  # points at the TCP's height: it hangs 0 below it
-    T = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, rim_z_m=0.06)
-    assert T[2, 3] == pytest.approx(0.06 + RIM_CLEARANCE_M)
+    T, z = place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, rim_z_m=0.06)
+    assert T[2, 3] == XYZ[2] and z == pytest.approx(0.06 + RIM_CLEARANCE_M)  # carried high
     tall = held.copy()
     tall[:, 2] -= 0.15  # its lowest points 15 cm below the TCP: already high enough at xyz
-    assert place_pose(tall, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, rim_z_m=0.06)[2, 3] == XYZ[2]
-    assert place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX)[2, 3] == XYZ[2]  # no rim given
+    assert place_pose(tall, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX, rim_z_m=0.06)[1] == XYZ[2]
+    assert place_pose(held, T_grasp, XYZ, 0.0, BIN_MIN, BIN_MAX)[1] == XYZ[2]  # no rim given
