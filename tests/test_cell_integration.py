@@ -95,3 +95,53 @@ def test_arm_fault_stops_the_cell_in_fault(tmp_path):
 def test_max_cycles_bounds_a_run(tmp_path):
     report, _ = _run("system1.yaml", 1, 0, tmp_path, max_cycles=2)
     assert report["end_state"] == "max_cycles" and report["cycles"] == 2 and report["objects_picked"] == 2
+
+
+@pytest.mark.parametrize("rim_z_m", [0.06, None])
+def test_the_held_object_is_let_go_just_above_the_bins_rim(rim_z_m, tmp_path):
+    """place.rim_z_m: carried to place.xyz, then straight down until the object's lowest
+    seen point is 3 cm above the rim, the jaws open, straight back up before anything
+    moves sideways (cell.place). Without it the jaws open at place.xyz."""
+    from dataclasses import replace
+
+    from cell.place import RIM_CLEARANCE_M
+
+    cfg = load_system(CONFIGS / "system2.yaml")
+    cfg = replace(cfg, system=cfg.system.model_copy(
+        update={"place": cfg.system.place.model_copy(update={"rim_z_m": rim_z_m})}))
+    devices = build_devices(cfg, sim=True, scenario=1, seed=0, speed_factor=math.inf)
+    events, bottoms = [], []
+    open_jaws, execute = devices.gripper.open, devices.arm.execute
+
+    def spy_open(*args, **kwargs):
+        events.append(("open", devices.arm.get_tcp_pose()[2, 3]))
+        return open_jaws(*args, **kwargs)
+
+    def spy_execute(traj, *args, **kwargs):
+        events.append((traj.label, None))
+        return execute(traj, *args, **kwargs)
+
+    devices.gripper.open, devices.arm.execute = spy_open, spy_execute
+
+    def on_cycle(rec, ctl):
+        if rec.outcome == "placed":
+            inst = next(i for i in ctl.instances if i.instance_id == ctl.grasp.instance_id)
+            hang = ctl.grasp.T_base_tcp[2, 3] - ctl.cloud.p_base[inst.point_idx, 2].min()
+            opened = [z for (name, z), (prev, _) in zip(events[1:], events)
+                      if name == "open" and prev in ("to_place", "into_bin")]
+            bottoms.append(opened[-1] - hang)
+
+    opts = RunOptions(sim=True, scenario=1, seed=0, max_cycles=3, speed_factor=math.inf)
+    report = run_cell(cfg, devices, opts, tmp_path, on_cycle=on_cycle)
+    assert report["objects_picked"] == 3 and len(bottoms) == 3
+    names = [name for name, _ in events]
+    place_z = cfg.system.place.xyz[2]
+    if rim_z_m is None:
+        assert "into_bin" not in names
+        opened = [z for (name, z), (prev, _) in zip(events[1:], events) if prev == "to_place"]
+        assert opened == pytest.approx([place_z] * 3, abs=1e-3)
+    else:  # the scenario's blocks hang short: every one comes down
+        assert bottoms == pytest.approx([rim_z_m + RIM_CLEARANCE_M] * 3, abs=2e-3)
+        for k, name in enumerate(names):
+            if name == "into_bin":
+                assert names[k - 1] == "to_place" and names[k + 1:k + 3] == ["open", "out_of_bin"]
