@@ -373,7 +373,7 @@ def cmd_dataset_generate(args) -> int:
     try:
         out = generate_dataset(capture_rig_of_system(system), str(system), _kind(args.kind),
                                args.scenes, args.seed, args.out, camera_pose_jitter=args.jitter,
-                               on_scene=progress)
+                               on_scene=progress, realism=args.realism)
     except (ConfigError, ValueError, FileExistsError) as exc:
         print(f"\ncell: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -401,7 +401,7 @@ def cmd_eval_segmentation(args) -> int:
     try:
         result = eval_segmentation(system, args.method, _kind(args.scenario), args.scenes,
                                    TEST_SEED if args.seed is None else args.seed, args.checkpoint,
-                                   overrides)
+                                   overrides, args.realism)
     except ValueError as exc:
         print(f"cell: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -446,7 +446,8 @@ def cmd_eval_table(args) -> int:
         return EXIT_CONFIG
     try:
         rows = eval_table(args.camera, scenarios, args.method, args.scenes,
-                          TEST_SEED if args.seed is None else args.seed, args.checkpoint, overrides)
+                          TEST_SEED if args.seed is None else args.seed, args.checkpoint, overrides,
+                          args.realism)
     except ValueError as exc:
         print(f"cell: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -500,6 +501,22 @@ def _set_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a perception parameter for this evaluation (repeatable), "
                         "e.g. contact_colour_tol=0")
+
+
+def _realism_arg(p: argparse.ArgumentParser) -> None:
+    """--realism on|off|LIST: the twins' realism knob (simulators/realism.py)."""
+
+    def realism(text: str):
+        from simulators.realism import Realism
+
+        try:
+            return Realism.parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    p.add_argument("--realism", type=realism, default="off", metavar="on|off|LIST",
+                   help="harder twin scenes and frames (README: Realistic twins): on, off, or "
+                        "a comma list of print, one_colour, table, background, sensor")
 
 
 def _detector_args(p: argparse.ArgumentParser) -> None:
@@ -661,6 +678,7 @@ def build_parser() -> argparse.ArgumentParser:
     dg.add_argument("--out", required=True)
     dg.add_argument("--kind", default="boxes", help="boxes (training blocks) or a scenario 1-6")
     dg.add_argument("--jitter", action="store_true", help="jitter the camera pose per scene")
+    _realism_arg(dg)
     dg.set_defaults(func=cmd_dataset_generate)
 
     t = sub.add_parser("train", help="train the policy network (configs/perception/boxes.yaml)")
@@ -677,6 +695,7 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--seed", type=int, help="first world seed (default 200000: never trained on)")
     es.add_argument("--json", action="store_true", help="one JSON object")
     _set_arg(es)
+    _realism_arg(es)
     es.set_defaults(func=cmd_eval_segmentation)
     et = esub.add_parser("table", help="methods x cameras x scenarios on shared scenes (JSON rows)")
     et.add_argument("--method", nargs="+", choices=METHODS, default=list(METHODS))
@@ -687,6 +706,7 @@ def build_parser() -> argparse.ArgumentParser:
     et.add_argument("--checkpoint", help="network weights (default: the systems')")
     et.add_argument("--json", action="store_true", help="one-line JSON")
     _set_arg(et)
+    _realism_arg(et)
     et.set_defaults(func=cmd_eval_table)
     eg = esub.add_parser("grasping", help="whole simulated cells per episode: recognition, grasp "
                          "success, clearance, picks per hour, failure reasons (JSON)")

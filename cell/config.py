@@ -181,6 +181,22 @@ class NoiseCfg(Strict):
     hole_radius_px: Annotated[int, Field(ge=1, le=1000)] = 3
 
 
+class ArtefactsCfg(Strict):
+    """The twin's device artefacts under realism `sensor` (hal.specs.DepthArtefacts)."""
+
+    flying_prob: Annotated[float, Field(ge=0, le=1)] = 0.0
+    flying_width_px: Annotated[int, Field(ge=1, le=20)] = 2
+    flying_jump_m: _upto(1.0) = 0.01
+    stereo_baseline_m: Annotated[float, Field(ge=-1, le=1)] = 0.0
+    speckle_density: Annotated[float, Field(ge=0, le=0.1)] = 0.0
+    speckle_radius_px: Annotated[int, Field(ge=1, le=50)] = 2
+    dark_albedo: Annotated[float, Field(ge=0, le=1)] = 0.0
+    projector_offset_m: Annotated[list[Annotated[float, Field(ge=-1, le=1)]],
+                                  Field(min_length=3, max_length=3)] = [0.0, 0.0, 0.0]
+    specular_exponent: Annotated[float, Field(ge=0, le=1e4)] = 0.0
+    specular_saturation: _upto(100.0) = 1.0
+
+
 class CameraFile(Strict):
     model: ModelName
     vendor: Text = ""
@@ -189,6 +205,7 @@ class CameraFile(Strict):
     depth_range_m: Annotated[list[_upto(MAX_DEPTH_M)], Field(min_length=2, max_length=2)]
     has_color: bool = True
     noise: NoiseCfg = NoiseCfg()
+    artefacts: ArtefactsCfg = ArtefactsCfg()  # optional: none unless given
     # Seconds one capture takes, exposure to frame (the controller's simulated clock
     # counts it; a capture during the carry hides it).
     capture_time_s: Annotated[float, Field(ge=0, le=MAX_CAPTURE_S)] = 0.0

@@ -18,6 +18,7 @@ from cell.wiring import T_base_cam_of, build_detector, capture_rig_of_system, pi
 from perception.deproject import frame_to_cloud
 from perception.evaluation import evaluate, recognition_rate
 from perception.types import PerceptionParams, PointCloud
+from simulators.realism import Realism
 
 TEST_SEED = 200000
 CONFIGS_DIR = Path("configs")
@@ -38,22 +39,24 @@ def system_of_camera(camera: str) -> Path:
                      f"{', '.join(found) or 'none'}); pass a system yaml instead")
 
 
-def _scenes(cfg_path: Path, scenario, n_scenes: int, seed: int):
+def _scenes(cfg_path: Path, scenario, n_scenes: int, seed: int, realism: Realism):
     from simulators.dataset import render_scene, world_of
 
     rig = capture_rig_of_system(cfg_path)
     for i in range(n_scenes):
-        yield render_scene(world_of(scenario, seed + i), rig, seed + i)
+        yield render_scene(world_of(scenario, seed + i, realism), rig, seed + i)
 
 
 def eval_segmentation(cfg_path: Path, method: str | None, scenario, n_scenes: int,
                       seed: int = TEST_SEED, checkpoint: str | None = None,
-                      overrides: dict[str, str] | None = None) -> dict:
+                      overrides: dict[str, str] | None = None,
+                      realism: Realism = Realism.OFF) -> dict:
     """Class-agnostic AP / AP50 / AP25 (ScanNet protocol) and recognition rate of one
-    detector (default: the system's) on `n_scenes` fresh scenes of `scenario`."""
+    detector (default: the system's) on `n_scenes` fresh scenes of `scenario`, made
+    harder by `realism`."""
     method = method or load_system(cfg_path).system.perception.method
     return eval_table([str(cfg_path)], [scenario], [method], n_scenes, seed, checkpoint,
-                      overrides)[0]
+                      overrides, realism)[0]
 
 
 def perception_params(cfg: SystemConfig,
@@ -158,10 +161,11 @@ def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: in
 
 def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes: int,
                seed: int = TEST_SEED, checkpoint: str | None = None,
-               overrides: dict[str, str] | None = None) -> list[dict]:
+               overrides: dict[str, str] | None = None,
+               realism: Realism = Realism.OFF) -> list[dict]:
     """Every method on the same rendered scenes: methods × cameras × scenarios, one row
-    each (fields as `eval_segmentation`, plus `set`: the perception `overrides`, when
-    given). Each scene is rendered once for all methods."""
+    each (fields as `eval_segmentation`, plus `set`: the perception `overrides`, and
+    `realism`, when given). Each scene is rendered once for all methods."""
     from perception.nn import PolicyNet
     from perception.policy import PolicyDetector
     from perception.baseline import BaselineDetector
@@ -182,7 +186,7 @@ def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes
             results = {m: [] for m in methods}
             times = {m: [] for m in methods}
             n_objects = 0
-            for scene in _scenes(cfg_path, scenario, n_scenes, seed):
+            for scene in _scenes(cfg_path, scenario, n_scenes, seed, realism):
                 cloud = PointCloud(scene["xyz"].astype(np.float64), scene["rgb"])
                 gt = scene["instance"].astype(np.int64)
                 _, counts = np.unique(gt[gt >= 0], return_counts=True)
@@ -202,5 +206,6 @@ def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes
                     "recognition_rate": round(100 * recognition_rate(results[m], params.c_theta, min_points=params.n_theta), 2),
                     "ms_per_scene": round(float(np.mean(times[m])), 1),
                     **({"set": dict(overrides)} if overrides else {}),
+                    **({"realism": str(realism)} if realism != Realism.OFF else {}),
                 })
     return rows

@@ -12,7 +12,7 @@ import numpy as np
 from cell.config import SystemConfig, load_system
 from hal import registry
 from hal.base import Arm, Camera, CameraIntrinsics, Gripper
-from hal.specs import CameraSpec, DepthNoise, GripperSpec
+from hal.specs import CameraSpec, DepthArtefacts, DepthNoise, GripperSpec
 from motion.robot import RobotModel, robot_spec_from_dict
 from motion.safety import SafetyLimits
 from motion.types import WorkspaceBox
@@ -79,6 +79,8 @@ def camera_spec_of(cfg: SystemConfig) -> CameraSpec:
         depth_min_m=cam.depth_range_m[0],
         depth_max_m=cam.depth_range_m[1],
         noise=DepthNoise(**cam.noise.model_dump()),
+        artefacts=DepthArtefacts(**{**cam.artefacts.model_dump(),
+                                    "projector_offset_m": tuple(cam.artefacts.projector_offset_m)}),
         serial=str(cfg.system.camera.options.get("serial", cam.driver_defaults.get("serial", ""))),
         has_color=cam.has_color,
         capture_time_s=cam.capture_time_s,

@@ -26,6 +26,32 @@ class DepthNoise:
 
 
 @dataclass(frozen=True)
+class DepthArtefacts:
+    """Device artefacts the camera twin adds when a world's realism has `sensor` on
+    (simulators/realism.py; metres, pixels; the defaults add none).
+
+    Stereo (D455): flying pixels (flying_prob of the pixels within flying_width_px of a
+    depth jump above flying_jump_m take a depth between the two sides), occlusion shadows
+    of a second imager stereo_baseline_m along the camera x axis (0: none), speckle
+    dropout clusters (speckle_density centres per pixel, radius speckle_radius_px).
+    Structured light (AiNSTEC): no return where albedo × cos(projector incidence) is below
+    dark_albedo, nor where a glossy surface's highlight gloss · cos(normal, half-vector)^
+    specular_exponent exceeds specular_saturation (exponent 0: none); the projector sits
+    at projector_offset_m in the camera frame."""
+
+    flying_prob: float = 0.0
+    flying_width_px: int = 2
+    flying_jump_m: float = 0.01
+    stereo_baseline_m: float = 0.0
+    speckle_density: float = 0.0
+    speckle_radius_px: int = 2
+    dark_albedo: float = 0.0
+    projector_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    specular_exponent: float = 0.0
+    specular_saturation: float = 1.0
+
+
+@dataclass(frozen=True)
 class CameraSpec:
     model: str
     intrinsics: CameraIntrinsics
@@ -35,6 +61,7 @@ class CameraSpec:
     serial: str = ""
     has_color: bool = True
     capture_time_s: float = 0.0  # one capture, exposure to frame (the cell waits this long)
+    artefacts: DepthArtefacts = DepthArtefacts()
 
 
 @dataclass(frozen=True)

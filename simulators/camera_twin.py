@@ -13,6 +13,13 @@ in which the arm is out of the image is the frame of an arm-less capture; the ar
 pixels and their neighbours are noised from a second stream (sim.seed, capture number,
 1). A capture does not advance the simulated clock: the cell controller accounts the
 camera's capture_time_s (it may capture while the arm moves, whose twin owns the clock).
+
+Realism (simulators/realism.py): an object or the table with a `surface` is painted with
+its colour function at each ray's hit point (object frame); when the world's realism has
+`sensor` on (`world.realism.sensor`, set by make_world), the camera's `artefacts` (its file's
+`artefacts:` section) are added from a third stream (sim.seed, capture number, 2): flying
+pixels before the noise model, lost returns (occlusion shadow, speckle, dark and
+glossy surfaces) after it. The arm is drawn without them.
 """
 
 from __future__ import annotations
@@ -30,7 +37,9 @@ from hal.errors import DeviceTimeout
 from hal.options import Text, TwinOptions, parse_options
 from hal.registry import register
 from hal.specs import CameraSpec, DepthNoise
+from simulators import realism
 from simulators.context import SimContext
+from simulators.realism import Surface
 from simulators.world import SimObject
 
 BACKGROUND_LABEL = -1  # static structure or no hit
@@ -53,6 +62,9 @@ class _Scene:
     raycaster: o3d.t.geometry.RaycastingScene
     labels: np.ndarray  # (G + 1,) int32
     colors: np.ndarray  # (G + 1, 3) float32, 0..255
+    gloss: np.ndarray  # (G + 1,) float32
+    # (geometry id, colour function, T_base_obj) of every surface painted by a function
+    surfaces: tuple[tuple[int, Surface, np.ndarray], ...]
 
 
 def _corrupted(frame: Frame, kind: str) -> Frame:
@@ -66,15 +78,20 @@ def _corrupted(frame: Frame, kind: str) -> Frame:
 
 def _build_scene(items: list[tuple[SimObject, int]]) -> _Scene:
     raycaster = o3d.t.geometry.RaycastingScene()
-    labels, colors = [], []
+    labels, colors, gloss, surfaces = [], [], [], []
     for obj, label in items:
-        raycaster.add_triangles(o3d.core.Tensor(obj.vertices_base().astype(np.float32)),
-                                o3d.core.Tensor(obj.triangles.astype(np.uint32)))
+        geometry = raycaster.add_triangles(o3d.core.Tensor(obj.vertices_base().astype(np.float32)),
+                                           o3d.core.Tensor(obj.triangles.astype(np.uint32)))
         labels.append(label)
         colors.append(obj.color_rgb)
+        gloss.append(obj.gloss)
+        if obj.surface is not None:
+            surfaces.append((geometry, obj.surface, obj.T_base_obj.copy()))
     labels.append(BACKGROUND_LABEL)
     colors.append((0, 0, 0))
-    return _Scene(raycaster, np.array(labels, np.int32), np.array(colors, np.float32))
+    gloss.append(0.0)
+    return _Scene(raycaster, np.array(labels, np.int32), np.array(colors, np.float32),
+                  np.array(gloss, np.float32), tuple(surfaces))
 
 
 def _capsule_template() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -213,6 +230,7 @@ class SimCamera(Camera):
         serial = parse_options(self.Options, options, "camera twin").serial
         self._serial = spec.serial or serial or f"sim-{spec.model}"
         self._rays = o3d.core.Tensor(camera_rays(spec, self.T_base_cam))
+        self._rays_np = self._rays.numpy().reshape(-1, 6)  # a view: painting's hit points
         self._scene: _Scene | None = None
         self._scene_key: tuple[int, int, int | None] | None = None
         self._arm_scene: _ArmScene | None = None
@@ -302,12 +320,13 @@ class SimCamera(Camera):
     def capture_with_labels(self, timeout_s: float = 2.0) -> tuple[Frame, np.ndarray]:
         """A frame plus the H×W int32 id of the object each pixel's ray hits (-1: static
         structure or nothing, ARM_LABEL: the arm or its gripper). Labels ignore dropout
-        and holes; mask with depth_m > 0."""
+        and holes (mask with depth_m > 0); a flying pixel keeps its ray's label."""
         self._require_connected()
         with self._sim.lock:
             scene = self._current_scene()
             stamp_s = self._sim.sim_time_s
             seed = self._sim.seed
+            artefacts = self._sim.world.realism.sensor
             arm_model, arm_q = self._sim.arm_model, self._sim.arm_q_rad
             arm = None if arm_model is None or arm_q is None else \
                 self._current_arm_scene(arm_model, arm_q)
@@ -322,8 +341,13 @@ class SimCamera(Camera):
         self._n_captures += 1
         spec = self.spec
         normals = hit["primitive_normals"].numpy()
-        depth = apply_depth_noise(clean, spec.noise, spec.depth_min_m, spec.depth_max_m, rng)
-        color = self._shade(scene, index, normals) if spec.has_color else None
+        albedo = self._albedo(scene, index, clean, normals)
+        art_rng = np.random.default_rng([seed, capture, 2]) if artefacts else None
+        measured = realism.flying_pixels(clean, spec.artefacts, art_rng) if artefacts else clean
+        depth = apply_depth_noise(measured, spec.noise, spec.depth_min_m, spec.depth_max_m, rng)
+        if artefacts:
+            depth[self._lost_returns(scene, index, clean, normals, albedo, art_rng)] = 0.0
+        color = _shade(albedo, normals) if spec.has_color else None
         labels = np.take(scene.labels, index)
         if arm is not None and arm.raycaster is not None:
             self._overlay_arm(arm, t_hit, clean, depth, color, labels,
@@ -379,12 +403,56 @@ class SimCamera(Camera):
             rgb *= _gain(hit["primitive_normals"].numpy()[wins])[:, None]
             color[v0:v1, u0:u1][wins] = rgb.astype(np.uint8)
 
-    @staticmethod
-    def _shade(scene: _Scene, index: np.ndarray, normals_base: np.ndarray) -> np.ndarray:
-        """Lambertian shading of each surface's colour under one distant light."""
+    def _points(self, pixels: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+        """Base-frame points (N, 3) float32 seen at flat pixel indices `pixels` at depth_m (N,)."""
+        rays = self._rays_np[pixels]
+        return rays[:, :3] + rays[:, 3:] * depth_m[:, None]
+
+    def _albedo(self, scene: _Scene, index: np.ndarray, clean: np.ndarray,
+                normals_base: np.ndarray) -> np.ndarray:
+        """(H, W, 3) float32 surface colour at each pixel before shading: the surface's
+        colour, or its colour function (print, table texture) at the hit point."""
         rgb = np.take(scene.colors, index, axis=0)  # np.take: ~4× faster than fancy indexing
-        rgb *= _gain(normals_base)[..., None]
-        return rgb.astype(np.uint8)
+        flat_index, flat_rgb = index.reshape(-1), rgb.reshape(-1, 3)
+        for geometry, surface, T in scene.surfaces:
+            px = np.flatnonzero(flat_index == geometry)
+            if px.size == 0:
+                continue
+            R = T[:3, :3].astype(np.float32)  # einsum: (N, 3) @ (3, 3) ~10× faster than matmul here
+            p_base = self._points(px, clean.reshape(-1)[px])
+            p_obj = np.einsum("ij,jk->ik", p_base - T[:3, 3].astype(np.float32), R)
+            n_obj = np.einsum("ij,jk->ik", normals_base.reshape(-1, 3)[px], R)
+            flat_rgb[px] = surface.rgb_at(p_obj, n_obj)
+        return rgb
+
+    def _lost_returns(self, scene: _Scene, index: np.ndarray, clean: np.ndarray,
+                      normals_base: np.ndarray, albedo: np.ndarray,
+                      rng: np.random.Generator) -> np.ndarray:
+        """Where the camera's artefacts lose the return (H×W bool): the second imager's
+        occlusion shadow and speckle (stereo), dark and glossy surfaces (structured light)."""
+        art = self.spec.artefacts
+        lost = realism.occlusion_shadow(clean, self.spec.intrinsics.fx, art.stereo_baseline_m)
+        lost |= realism.speckle(clean.shape, art, rng)
+        if art.dark_albedo <= 0.0 and art.specular_exponent <= 0.0:
+            return lost
+        px = np.flatnonzero(clean > 0.0)
+        p = self._points(px, clean.reshape(-1)[px])
+        n = normals_base.reshape(-1, 3)[px]
+        camera = self.T_base_cam[:3, 3].astype(np.float32)
+        projector = (self.T_base_cam[:3, :3] @ np.asarray(art.projector_offset_m)).astype(np.float32) + camera
+        luma = albedo.reshape(-1, 3)[px] @ np.array([0.2126, 0.7152, 0.0722], np.float32) / 255.0
+        cos_incidence = np.abs(np.einsum("ij,ij->i", n, realism.unit_rows(projector - p)))
+        gloss = scene.gloss[index.reshape(-1)[px]]
+        on_surface = np.zeros(lost.size, dtype=bool)
+        on_surface[px] = (realism.dark_surface_loss(luma, cos_incidence, art, rng)
+                          | realism.specular_loss(p, n, camera, projector, gloss, art))
+        return lost | on_surface.reshape(lost.shape)
+
+
+def _shade(albedo: np.ndarray, normals_base: np.ndarray) -> np.ndarray:
+    """Lambertian shading of the surface colours under one distant light."""
+    albedo *= _gain(normals_base)[..., None]
+    return albedo.astype(np.uint8)
 
 
 def _gain(normals_base: np.ndarray) -> np.ndarray:

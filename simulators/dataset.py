@@ -3,7 +3,9 @@ docs/PERCEPTION_CONTRACTS.md: world → camera-twin capture (noise on) → base-
 pick-area crop → one point per occupied 0.005 m voxel, labelled by majority.
 
 The camera, its hand-eye pose and the pick area come in a `CaptureRig`, which cell.wiring
-builds from a system file (simulators never import cell).
+builds from a system file (simulators never import cell). A `Realism` (simulators/realism.py)
+makes the worlds harder; the world carries it, so render_scene's capture adds the sensor
+artefacts too, and static structure (the background) is labelled background.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from perception.dataset import (BACKGROUND_CLASS, BACKGROUND_INSTANCE, BOXES_KIN
 from perception.deproject import camera_to_base, depth_to_points_cam
 from simulators.camera_twin import BACKGROUND_LABEL, SimCamera
 from simulators.context import SimContext
+from simulators.realism import Realism
 from simulators.scenarios import SCENARIOS, make_boxes_world, make_world
 from simulators.world import World
 
@@ -57,8 +60,10 @@ def kind_name(kind: DatasetKind) -> str:
                      f"got {kind!r}")
 
 
-def world_of(kind: DatasetKind, seed: int) -> World:
-    return make_boxes_world(seed) if kind_name(kind) == BOXES_KIND else make_world(kind, seed)
+def world_of(kind: DatasetKind, seed: int, realism: Realism = Realism.OFF) -> World:
+    if kind_name(kind) == BOXES_KIND:
+        return make_boxes_world(seed, realism)
+    return make_world(kind, seed, realism)
 
 
 def jittered_pose(T_base_cam: np.ndarray, seed: int) -> np.ndarray:
@@ -86,7 +91,8 @@ def _class_of_object(world: World) -> dict[int, int]:
 def render_scene(world: World, rig: CaptureRig, seed: int,
                  T_base_cam: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """One scene's arrays (contract format) from a capture of `world` with noise seeded by
-    `seed`; `T_base_cam` overrides the rig's pose (jitter).
+    `seed` (and the sensor artefacts when world.realism has them on); `T_base_cam`
+    overrides the rig's pose (jitter).
 
     A voxel's instance is the object id most of its points hit (ties go to the lower id,
     background first); its semantic class is that instance's class, so the two never disagree."""
@@ -129,12 +135,14 @@ def render_scene(world: World, rig: CaptureRig, seed: int,
 
 def generate_dataset(rig: CaptureRig, system: str, kind: DatasetKind, n_scenes: int, seed: int,
                      out_dir: str | Path, camera_pose_jitter: bool = False,
-                     on_scene: Callable[[int, Path], None] | None = None) -> Path:
+                     on_scene: Callable[[int, Path], None] | None = None,
+                     realism: Realism = Realism.OFF) -> Path:
     """Write a cdrgp-boxes-v1 set of `n_scenes` scenes to `out_dir` (created; refused
     when it already holds a set) and return it. Scene i is world seed `seed + i` of
-    `kind` ("boxes" or scenario 1–6) seen by the system's camera twin; `on_scene(i, path)`
-    is called after each scene is written. meta.json is written last. `system` names the
-    system file the rig came from (recorded in meta.json)."""
+    `kind` ("boxes" or scenario 1–6) with the effects of `realism`, seen by the system's
+    camera twin; `on_scene(i, path)` is called after each scene is written. meta.json is
+    written last; `system` names the system file the rig came from (recorded in
+    meta.json; the realism is not: the format's meta keys are fixed)."""
     if n_scenes < 1:
         raise ValueError(f"n_scenes must be >= 1, got {n_scenes}")
     name = kind_name(kind)  # refuses a bad kind before anything is written
@@ -144,7 +152,7 @@ def generate_dataset(rig: CaptureRig, system: str, kind: DatasetKind, n_scenes: 
     out.mkdir(parents=True, exist_ok=True)
     seeds = [seed + i for i in range(n_scenes)]
     for i, world_seed in enumerate(seeds):
-        world = world_of(kind, world_seed)
+        world = world_of(kind, world_seed, realism)
         pose = jittered_pose(rig.T_base_cam, world_seed) if camera_pose_jitter else None
         path = scene_path(out, i)
         save_scene(path, render_scene(world, rig, world_seed, pose))

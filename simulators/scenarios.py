@@ -5,6 +5,12 @@ Base frame = robot base frame. The table top is the plane through (0.5, -0.1, 0)
 seeded tilt of 0.2°–0.8°; every object stands on it (or on a flat top of another object)
 with its z axis along the table normal, inside the pick area. Static structure: the table
 slab, a fixture post outside the workspace box and the place bin.
+
+A `Realism` (simulators/realism.py) other than OFF is applied to the finished scene from
+its own random streams, so the objects stand where they stand without it: print, one-colour
+scenes and the table's texture change colours; `background` adds structure in free space
+(BACKGROUND_KINDS: a base plate over the edge of the objects' area, cables on the table, a
+storage box beyond it, a wall behind the table) to World.static.
 """
 
 from __future__ import annotations
@@ -18,8 +24,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from simulators import shapes
-from simulators.geometry import (PENETRATION_TOL_M, convex_polygon_distance, footprint_xy,
-                                 interpenetration_depth, objects_touching)
+from simulators.geometry import (PENETRATION_TOL_M, TriMesh, convex_polygon_distance,
+                                 footprint_xy, interpenetration_depth, objects_touching)
+from simulators.realism import (Realism, assign_gloss, effect_rng, hsv_rgb, one_colour_palette,
+                                print_inks, printed_surface, product_colour, table_surface)
 from simulators.shapes import Shape, make_shape
 from simulators.world import SimObject, World
 
@@ -67,6 +75,21 @@ BOXES_APART_GAP_RANGE_M = (0.003, 0.03)  # per scene: loose blocks from nearly t
 # A stacked block may rest right against a neighbour (as in a real pile); the xy clearance
 # to every object but its support only has to rule out overlap.
 BOXES_STACK_GAP_M = TOUCH_GAP_RANGE_M[0] / 2
+
+# Background structure (realism `background`), placed in free space after the objects.
+BACKGROUND_KINDS = ("base_plate", "cable", "storage_box", "back_wall")
+BACKGROUND_GAP_M = 0.012  # footprint clearance to objects, fixture, bin and other structure
+TABLE_MARGIN_M = 0.01  # structure on the table keeps this far inside the slab's top
+PLATE_RADIUS_RANGE_M = (0.06, 0.09)  # half size of the plate
+PLATE_HEIGHT_RANGE_M = (0.010, 0.020)
+PLATE_REACH_RANGE_M = (-0.02, 0.03)  # into the objects' area over its edge (< 0: short of it)
+CABLE_RADIUS_RANGE_M = (0.0025, 0.005)
+CABLE_OFFSET_RANGE_M = (-0.02, 0.07)  # of a cable's line outside an edge of the objects' area
+CABLE_SEGMENT_M = 0.04  # a cable is a chain of capsules this long
+CABLE_MIN_LENGTH_M = 0.16  # shorter free runs are not laid
+CABLES_PER_SCENE = (1, 3)
+WALL_X_M = -0.30  # behind the table's near edge (x 0.05), beyond the robot's base
+FLOOR_Z_M = -0.9  # where the wall stands (simulators.physics puts its floor there too)
 
 
 class ScenarioError(RuntimeError):
@@ -343,8 +366,9 @@ def _distinct_colours(n: int, rng: np.random.Generator) -> list[tuple[int, int, 
 
 
 def _generate(scenario: int, seed: int, build: Callable[[_Layout], bool],
-              meets_targets: Callable[[World], bool], what: str) -> World:
-    """A world on a freshly tilted table: layouts from `build` until one meets the targets."""
+              meets_targets: Callable[[World], bool], what: str, realism: Realism) -> World:
+    """A world on a freshly tilted table: layouts from `build` until one meets the targets,
+    then the scene effects of `realism`."""
     rng = np.random.default_rng([seed, scenario])
     R_base_table = _table_rotation(rng)
     world = World(table_normal=R_base_table[:, 2].copy(), table_point=TABLE_POINT_M.copy(),
@@ -359,22 +383,215 @@ def _generate(scenario: int, seed: int, build: Callable[[_Layout], bool],
             for obj, rgb in zip(world.objects, _distinct_colours(len(world.objects), rng)):
                 obj.color_rgb = rgb
             world.touch()
+            _apply_realism(world, R_base_table, realism)
             return world
     raise ScenarioError(f"{what}, seed {seed}: no valid scene after {_MAX_SCENE_ATTEMPTS} attempts")
 
 
-def make_world(scenario: int, seed: int) -> World:
-    """The scene of `scenario` (see SCENARIOS) for `seed`; identical for identical inputs."""
+def make_world(scenario: int, seed: int, realism: Realism = Realism.OFF) -> World:
+    """The scene of `scenario` (see SCENARIOS) for `seed` with the scene effects of
+    `realism` (the same objects in the same places whatever it is); identical for
+    identical inputs."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario}; expected one of {sorted(SCENARIOS)}")
     return _generate(scenario, seed, lambda layout: _build(scenario, layout),
-                     lambda world: _meets_targets(scenario, world), f"scenario {scenario}")
+                     lambda world: _meets_targets(scenario, world), f"scenario {scenario}", realism)
 
 
-def make_boxes_world(seed: int) -> World:
+def make_boxes_world(seed: int, realism: Realism = Realism.OFF) -> World:
     """A "Boxes" training world for `seed` (World.scenario = BOXES_SCENARIO): seen blocks
-    only, touching in rows, loose and stacked (see _boxes); identical for identical seeds."""
-    return _generate(BOXES_SCENARIO, seed, _boxes, lambda world: True, "boxes world")
+    only, touching in rows, loose and stacked (see _boxes), with the scene effects of
+    `realism`; identical for identical inputs."""
+    return _generate(BOXES_SCENARIO, seed, _boxes, lambda world: True, "boxes world", realism)
+
+
+# ---------------------------------------------------------------- realism: scene effects
+def _apply_realism(world: World, R_base_table: np.ndarray, realism: Realism) -> None:
+    """The scene effects of `realism` on a finished world, each from its own stream."""
+    if realism == Realism.OFF:
+        return
+    world.realism = realism
+
+    def stream(effect: str) -> np.random.Generator:
+        return effect_rng(world.seed, world.scenario, effect)
+
+    palette = None
+    if realism.one_colour:
+        palette = one_colour_palette(stream("one_colour"), len(world.objects))
+    for obj, rgb in zip(world.objects, palette or ()):
+        obj.color_rgb = rgb
+    if realism.print:
+        _print_objects(world, stream("print"), shared=palette is not None)
+    if realism.table:
+        table = next(s for s in world.static if s.kind == "table")
+        table.surface = table_surface(stream("table"))
+        table.color_rgb = table.surface.base_rgb
+    if realism.background:
+        world.static += _background_structure(world, R_base_table, stream("background"))
+    if realism.sensor:
+        rng = stream("sensor")
+        for obj in world.objects:
+            obj.gloss = assign_gloss(obj.kind, rng)
+    world.touch()
+
+
+def _print_objects(world: World, rng: np.random.Generator, shared: bool) -> None:
+    """Models printed products: each object gets a product-like base colour and a print
+    (realism.printed_surface); in a one-colour scene (`shared`) the objects keep their
+    shared colour and share the inks too, as one product's packaging does."""
+    inks = print_inks(rng, world.objects[0].color_rgb) if shared and world.objects else None
+    for obj in world.objects:
+        if not shared:
+            obj.color_rgb = product_colour(rng)
+        v = obj.vertices_obj
+        obj.surface = printed_surface(rng, obj.color_rgb, v.min(0), v.max(0),
+                                      inks or print_inks(rng, obj.color_rgb))
+
+
+@dataclass
+class _FreeSpace:
+    """The footprints background structure keeps BACKGROUND_GAP_M from, and the table top
+    that structure on the table stays on."""
+
+    hulls: list[np.ndarray]
+    table_min_xy: np.ndarray
+    table_max_xy: np.ndarray
+
+    def fits(self, obj: SimObject) -> bool:
+        hull = footprint_xy(obj)
+        on_table = np.all(hull >= self.table_min_xy) and np.all(hull <= self.table_max_xy)
+        return bool(on_table) and all(convex_polygon_distance(hull, h) >= BACKGROUND_GAP_M
+                                      for h in self.hulls)
+
+    def take(self, objs: list[SimObject]) -> None:
+        self.hulls += [footprint_xy(o) for o in objs]
+
+
+def _structure(kind: str, mesh: TriMesh, T_base_obj: np.ndarray,
+               rgb: tuple[int, int, int], gloss: float = 0.0) -> SimObject:
+    return SimObject(obj_id=0, kind=kind, seen=False,  # numbered by _background_structure
+                     vertices_obj=mesh.vertices, triangles=mesh.triangles, T_base_obj=T_base_obj,
+                     color_rgb=rgb, gloss=gloss)
+
+
+def _background_structure(world: World, R_base_table: np.ndarray,
+                          rng: np.random.Generator) -> list[SimObject]:
+    """Structure a real cell has in view (BACKGROUND_KINDS), each item in free space: clear
+    of every object's footprint, of the fixture and bin, and of each other."""
+    half = np.array(TABLE_SIZE_M[:2]) / 2 - TABLE_MARGIN_M
+    free = _FreeSpace([footprint_xy(o) for o in world.objects]
+                      + [footprint_xy(s) for s in world.static if s.kind != "table"],
+                      TABLE_POINT_M[:2] - half, TABLE_POINT_M[:2] + half)
+    added: list[SimObject] = []
+    n_cables = int(rng.integers(CABLES_PER_SCENE[0], CABLES_PER_SCENE[1] + 1))
+    for build in (_base_plate, _storage_box, *[_cable] * n_cables):
+        items = build(world, R_base_table, rng, free)
+        free.take(items)
+        added += items
+    wall = shapes.box_mesh(0.02, TABLE_SIZE_M[1] + 0.3, 1.5)
+    paint = hsv_rgb(rng.uniform(0.05, 0.15), rng.uniform(0.0, 0.1), rng.uniform(0.75, 0.92))
+    added.append(_structure("back_wall", wall, _rz(0.0, (WALL_X_M, TABLE_POINT_M[1], FLOOR_Z_M)), paint))
+    for i, obj in enumerate(added):
+        obj.obj_id = -(len(world.static) + i + 1)
+    return added
+
+
+def _base_plate(world: World, R_base_table: np.ndarray, rng: np.random.Generator,
+                free: _FreeSpace) -> list[SimObject]:
+    """Models the mounting plate of a robot or fixture next to the objects: a disc or a
+    square plate 10–20 mm high, aluminium or black, over an edge of the objects' area
+    (up to 30 mm into it, or short of it by up to 20 mm: it always straddles the edge of
+    the pick area perception crops to). [] when no such place is free."""
+    r = rng.uniform(*PLATE_RADIUS_RANGE_M)
+    height = rng.uniform(*PLATE_HEIGHT_RANGE_M)
+    disc = rng.random() < 0.5
+    mesh = shapes.cylinder(r, height).mesh if disc else shapes.box_mesh(2 * r, 2 * r, height)
+    aluminium = rng.random() < 0.6
+    rgb = hsv_rgb(0.6, 0.03, rng.uniform(0.62, 0.78)) if aluminium else \
+        hsv_rgb(0.0, 0.0, rng.uniform(0.12, 0.22))
+    for _ in range(_MAX_POSE_TRIES):
+        side = int(rng.integers(4))  # edge x min, x max, y min, y max of the objects' area
+        axis, sign = side // 2, (-1.0, 1.0)[side % 2]
+        centre = rng.uniform(PICK_MIN_XY_M, PICK_MAX_XY_M)
+        edge = (PICK_MIN_XY_M, PICK_MAX_XY_M)[side % 2][axis]
+        centre[axis] = edge + sign * (r - rng.uniform(*PLATE_REACH_RANGE_M))
+        plate = _structure("base_plate", mesh, _pose_on_table(world, R_base_table, *centre, 0.0),
+                           rgb, gloss=0.6 if aluminium else 0.1)
+        if free.fits(plate):
+            return [plate]
+    return []
+
+
+def _storage_box(world: World, R_base_table: np.ndarray, rng: np.random.Generator,
+                 free: _FreeSpace) -> list[SimObject]:
+    """Models a box or crate standing on the table beyond the objects' area (x above it,
+    towards the far edge System I sees and under System II's camera): cardboard or
+    coloured plastic, 50–120 mm high. [] when no place is free."""
+    sx, sy, sz = rng.uniform(0.08, 0.12), rng.uniform(0.12, 0.22), rng.uniform(0.05, 0.12)
+    mesh = shapes.box_mesh(sx, sy, sz)
+    cardboard = rng.random() < 0.5
+    rgb = hsv_rgb(0.08, 0.45, rng.uniform(0.55, 0.75)) if cardboard else \
+        hsv_rgb(rng.random(), rng.uniform(0.4, 0.7), rng.uniform(0.35, 0.6))
+    x_lo = PICK_MAX_XY_M[0] + BACKGROUND_GAP_M + sx / 2
+    x_hi = TABLE_POINT_M[0] + TABLE_SIZE_M[0] / 2 - TABLE_MARGIN_M - sx / 2 - 0.02
+    for _ in range(_MAX_POSE_TRIES // 4):
+        x, y = rng.uniform(x_lo, x_hi), rng.uniform(-0.45, 0.30)
+        box = _structure("storage_box", mesh,
+                         _pose_on_table(world, R_base_table, x, y, rng.uniform(-0.3, 0.3)), rgb)
+        if free.fits(box):
+            return [box]
+    return []
+
+
+def _cable(world: World, R_base_table: np.ndarray, rng: np.random.Generator,
+           free: _FreeSpace) -> list[SimObject]:
+    """Models a cable lying on the table (a camera, gripper or power lead): a 5–10 mm tube
+    wiggling along an edge of the objects' area, partly over it where that is free, as a
+    chain of capsules (a convex static body each). The longest free run of its path, at
+    least CABLE_MIN_LENGTH_M; [] when there is none."""
+    radius = rng.uniform(*CABLE_RADIUS_RANGE_M)
+    rgb = [hsv_rgb(0.0, 0.0, 0.1), hsv_rgb(0.0, 0.0, 0.45), hsv_rgb(0.6, 0.7, 0.55),
+           hsv_rgb(0.07, 0.85, 0.9)][int(rng.choice(4, p=[0.6, 0.15, 0.15, 0.1]))]
+    min_segments = math.ceil(CABLE_MIN_LENGTH_M / CABLE_SEGMENT_M)
+    for _ in range(_MAX_POSE_TRIES // 20):
+        side = int(rng.integers(4))
+        axis, sign = side // 2, (-1.0, 1.0)[side % 2]
+        edge = (PICK_MIN_XY_M, PICK_MAX_XY_M)[side % 2][axis]
+        s = np.arange(PICK_MIN_XY_M[1 - axis] - 0.15, PICK_MAX_XY_M[1 - axis] + 0.15, CABLE_SEGMENT_M)
+        wavelength, phase = rng.uniform(0.15, 0.4), rng.uniform(0, 2 * np.pi)
+        wiggle = rng.uniform(0.005, 0.02) * np.sin(2 * np.pi * s / wavelength + phase)
+        path = np.empty((len(s), 2))
+        path[:, 1 - axis] = s
+        path[:, axis] = edge + sign * (rng.uniform(*CABLE_OFFSET_RANGE_M) + wiggle)
+        links = [_cable_link(world, R_base_table, a, b, radius, rgb)
+                 for a, b in zip(path[:-1], path[1:])]
+        run = _longest_run([free.fits(link) for link in links])
+        if run.stop - run.start >= min_segments:
+            return links[run]
+    return []
+
+
+def _cable_link(world: World, R_base_table: np.ndarray, a: np.ndarray, b: np.ndarray,
+                radius: float, rgb: tuple[int, int, int]) -> SimObject:
+    """A capsule lying on the table whose end spheres are centred over a and b: links of a
+    chain overlap in their end spheres, one smooth tube."""
+    d = b - a
+    mesh = shapes.capsule(radius, float(np.linalg.norm(d)) + 2 * radius).mesh
+    T = _pose_on_table(world, R_base_table, *((a + b) / 2), float(np.arctan2(d[1], d[0])))
+    return _structure("cable", mesh, T, rgb)
+
+
+def _longest_run(ok: list[bool]) -> slice:
+    """The longest stretch of consecutive True values."""
+    best, start = slice(0, 0), None
+    for i, flag in enumerate([*ok, False]):
+        if flag and start is None:
+            start = i
+        elif not flag and start is not None:
+            if i - start > best.stop - best.start:
+                best = slice(start, i)
+            start = None
+    return best
 
 
 # ---------------------------------------------------------------- scene statistics and checks

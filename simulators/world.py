@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from simulators.realism import Realism, Surface
+
 
 @dataclass
 class SimObject:
@@ -24,6 +26,11 @@ class SimObject:
     color_rgb: tuple[int, int, int] = (200, 80, 60)
     slippery: bool = False  # smooth surfaces (the long can) slip out of the gripper
     on_table: bool = True  # False once carried away (picked) or held by the gripper
+    # Realism (simulators/realism.py): a colour function of the object-frame surface point
+    # (print, table texture) the camera twin paints instead of color_rgb, and the
+    # specular reflectance its sensor artefacts read (0: matte).
+    surface: Surface | None = None
+    gloss: float = 0.0
 
     def vertices_base(self) -> np.ndarray:
         return self.vertices_obj @ self.T_base_obj[:3, :3].T + self.T_base_obj[:3, 3]
@@ -40,6 +47,7 @@ class World:
     seed: int = 0
     scenario: int = 0
     version: int = 0  # bumped on every geometry change so renderers can rebuild
+    realism: Realism = Realism.OFF  # what make_world applied; the camera twin reads .sensor
 
     def table_height_at(self, x: float, y: float) -> float:
         """z of the table top below (x, y)."""

@@ -14,6 +14,15 @@ noise:  # stereo: sigma grows with z^2 (subpixel 0.08 px, f 640 px, b 95 mm -> 1
   edge_dropout_prob: 0.6
   hole_fraction: 0.01
   hole_radius_px: 3
+artefacts:  # realism `sensor` only (simulators/realism.py): what active stereo adds
+  flying_prob: 0.5  # mixed depths (between the two sides) on half the pixels within 2 px of a jump
+  flying_width_px: 2
+  flying_jump_m: 0.008
+  # The right imager, 95 mm along camera x: occlusion shadows left of tall objects, as wide
+  # as their disparity jump, and the invalid band along the image's left edge.
+  stereo_baseline_m: 0.095
+  speckle_density: 0.0003  # dropout clusters per pixel (~0.25 % of the image)
+  speckle_radius_px: 2
 # One capture: a frame at 30 fps (33 ms exposure and stereo matching) plus USB readout.
 # ASSUMPTION: 0.05 s in all (no datasheet figure for trigger-to-frame latency).
 capture_time_s: 0.05
