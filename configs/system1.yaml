@@ -30,7 +30,6 @@ place:  # TCP position where a grasped object is released, and the bin it drops 
   yaw_rad: 0.0
   bin_min: [0.145, -0.525, -0.05]  # the bin's inside (220 mm outside, 5 mm walls)
   bin_max: [0.355, -0.315, 0.30]
-  rim_z_m: 0.06  # the bin's wall tops: let go 3 cm above them
 perception:
   method: cdrgp  # SSGC-Seg + PointGroup geo-clustering split at contacts + ScoreNet‡ (README: Perception)
   checkpoint: ../models/boxes/policy.pt  # trained on AiNSTEC boxes only (models/boxes/MODEL_CARD.md)

@@ -232,12 +232,12 @@ def test_table_is_tilted_and_static_structure_is_placed(seed):
     assert np.ptp(post[:, 2]) >= 0.2
     bin_v = static["place_bin"].vertices_base()
     # the config's bin box is the bin's inside: its walls stand just around it, as high as
-    # place.rim_z_m (the tilted table, up to 0.8°, moves them by up to 8 mm)
+    # BIN_HEIGHT_M (the tilted table, up to 0.8°, moves them by up to 8 mm)
     wall = scenarios.BIN_WALL_M
     np.testing.assert_allclose(bin_v[:, :2].min(0), bin_min[:2] - wall, atol=0.003)
     np.testing.assert_allclose(bin_v[:, :2].max(0), bin_max[:2] + wall, atol=0.003)
     assert bin_v[:, 2].min() >= bin_min[2] and bin_v[:, 2].max() <= bin_max[2]
-    assert bin_v[:, 2].max() == pytest.approx(sysc["place"]["rim_z_m"], abs=0.008)
+    assert bin_v[:, 2].max() == pytest.approx(scenarios.BIN_HEIGHT_M, abs=0.008)
     assert bin_v[:, 1].max() < scenarios.PICK_MIN_XY_M[1]
     slab = static["table"].vertices_base()
     assert slab[:, 0].min() < 0.1 and slab[:, 0].max() > 0.8 and slab[:, 1].min() < -0.6
