@@ -8,13 +8,13 @@ hangs in the jaws) and the bin's inner box (`place.bin_min` / `bin_max`):
                   the bin is wide goes in along its diagonal (MuJoCo, System I scenario 4
                   seed 0: at place.yaw_rad it bridged the walls and rolled out)
 
-    `release_z`   with place.rim_z_m (the bin's wall tops), the arm comes straight down
-                  from place.xyz until the held object's lowest seen point is
-                  RIM_CLEARANCE_M above the rim, lets go, and rises again: an object that
-                  hangs short is let go low, not 10 cm above the floor (MuJoCo, System I
-                  scenarios 2 and 4 seed 2: a prism bounced off the pile and out over a
-                  wall, a can rolled out; both stay in). Straight down over the bin, not a
-                  lower carry: carried low, mugs and bottles hit the wall on the way in
+    `release_z`   with place.rim_z_m (the bin's wall tops; unset in the shipped configs),
+                  the arm comes straight down from place.xyz until the held object's
+                  lowest seen point is RIM_CLEARANCE_M above the rim, lets go, and rises
+                  again: an object that hangs short is let go low. In MuJoCo it kept a
+                  bouncing prism and a rolling can in the bin (System I scenarios 2 and 4,
+                  seed 2) but lost a mug and a bottle elsewhere (scenario 3, seeds 1 and 3)
+                  and cost 15-18 % picks per hour: no gain beyond the bin's noise
 
 Measured and left out: drop spots taking turns 4 cm off the middle (so that no pile grows
 under one spot) let more objects bounce out over the nearer wall than it saved (MuJoCo,
