@@ -61,8 +61,13 @@ objects cleared of 144 and grasp attempts, System I / System II; all stages: 139
     (scenario 4, System I: 16 instead of 20 of 25, measured before the hidden-support
     bound became a preference);
   - two pad overlaps instead of one: ±1 attempt.
-(The ablations ran with an extra stage that joined unassigned points to the instance they
-touch; it changed nothing cleared and cost System II 2 attempts, and was removed.)
+(These ablations ran with an earlier stage that joined unassigned points to the instance
+they touch; on the geometric twin it changed nothing cleared and cost System II 2 attempts,
+and was removed. `join_loose`, its narrower successor — within grasp_join_radius_m and
+nearer the target than any other instance, fragments unassigned — earns its place in
+MuJoCo: seeds 20–24, System I scenario 2 clearance 96.4 → 100 %, System II scenario 4
+96.3 → 100 %: a lying can's missed voxels and a bar's split-off side face no longer block
+every grasp.)
 Rim grasps (System II's 2F-85, MuJoCo twin, `cell eval grasping`, seeds 0–4, without →
 with): cleared 87.5 → 100 % in scenario 3 and 93.1 → 96.6 % in scenario 5 (the 80 mm
 bowls), 88 → 96 % in scenario 4 (the 84 mm rings), grasp success unchanged (100, 93.1 →
