@@ -46,7 +46,7 @@ from motion.visibility import ViewVolume
 from perception.deproject import frame_to_cloud
 from perception.errors import PerceptionError
 from perception.grasp_planner import (FailedGrasp, GraspPlan, GripperGeometry, plan_grasps,
-                                      scene_from_cloud)
+                                      observed_scene)
 from perception.scoring import grasp_order
 from perception.types import (Detector, GraspCandidate, Instance, PerceptionParams, PointCloud,
                               SceneCloud)
@@ -59,6 +59,14 @@ log = logging.getLogger("cell")
 # (MuJoCo, System I scenario 4 seed 0: the 200 mm can, 0.10 m reach, showed at the edge of
 # the pick area in the carry's frame with no margin).
 HELD_MARGIN_M = 0.04
+
+
+def pregrasp_pose(grasp: GraspCandidate, approach_height_m: float) -> np.ndarray:
+    """T_base_tcp above the grasp, `approach_height_m` over the object's top, from which
+    the arm comes straight down the tool axis."""
+    T = grasp.T_base_tcp.copy()
+    T[2, 3] = grasp.top_z_m + approach_height_m
+    return T
 
 
 @dataclass
@@ -662,11 +670,8 @@ class CellController:
     def _scene(self) -> SceneCloud:
         """The voxel cloud the detector saw, labelled with its instances (a detector that
         keeps none: the cloud cropped to the pick area and voxelised here)."""
-        scene = getattr(self.detector, "scene_cloud", lambda: None)()
-        if scene is None:
-            scene = scene_from_cloud(self.cloud.p_base, self.instances, self.pick_area.min_m,
-                                     self.pick_area.max_m, self.cfg.system.perception.voxel_size_m)
-        return scene
+        return observed_scene(self.detector, self.cloud.p_base, self.instances, self.pick_area.min_m,
+                              self.pick_area.max_m, self.cfg.system.perception.voxel_size_m)
 
     def _plan_grasps(self, eligible: list[Instance]) -> GraspPlan:
         params, geometry = self._planner_inputs()
@@ -749,8 +754,7 @@ class CellController:
     def _plan_approach(self, grasp: GraspCandidate) -> list[JointTrajectory]:
         """Joint move to the pre-grasp pose above the object, then straight down the tool axis."""
         T_grasp = grasp.T_base_tcp
-        T_pre = T_grasp.copy()
-        T_pre[2, 3] = grasp.top_z_m + self.cfg.system.motion.approach_height_m
+        T_pre = pregrasp_pose(grasp, self.cfg.system.motion.approach_height_m)
         home = self.dev.model.spec.home_rad
         q_pre = self._ik(T_pre, home)
         for T in (T_pre, T_grasp):

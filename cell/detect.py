@@ -28,7 +28,8 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from cell.config import SystemConfig
-from cell.report import PALETTE, top_view_png
+from cell.controller import pregrasp_pose
+from cell.report import PALETTE, jaw_marks, top_view_png
 from cell.wiring import (T_base_cam_of, build_detector, gripper_geometry_of, pick_area_of,
                          workspace_of)
 from hal import registry
@@ -40,7 +41,7 @@ from motion.robot import RobotModel, robot_spec_from_dict
 from motion.safety import SafetyLimits
 from perception.deproject import frame_to_cloud
 from perception.errors import PerceptionError
-from perception.grasp_planner import GraspPlan, plan_grasps, scene_from_cloud
+from perception.grasp_planner import GraspPlan, observed_scene, plan_grasps
 from perception.scoring import grasp_order
 from perception.types import GraspCandidate, Instance, PerceptionParams
 
@@ -88,7 +89,7 @@ class FrameDetector:
         # ids from 1 (SC order): the label of the instance's pixels
         instances = [dataclasses.replace(inst, instance_id=n + 1) for n, inst in enumerate(found)]
         t2 = time.perf_counter()
-        grasp, why_not, plan = self._choose(cloud, instances)
+        grasp, why_not, plan = self._choose(cloud, found, instances)
         t3 = time.perf_counter()
         labels = np.zeros(frame.depth_m.shape, dtype=np.uint16)
         for inst in instances:
@@ -111,19 +112,18 @@ class FrameDetector:
             row["rejected"] = plan.rejected()
         return row, cloud.p_base, instances, grasp, labels
 
-    def _choose(self, cloud, instances: list[Instance]) -> tuple[GraspCandidate | None, str,
-                                                                 GraspPlan | None]:
+    def _choose(self, cloud, found: list[Instance], instances: list[Instance]
+                ) -> tuple[GraspCandidate | None, str, GraspPlan | None]:
         """The cell's choice (cell.controller `_select`): SC ≥ C_θ, planned on the whole
-        scene, first candidate IK and the safety limits accept."""
+        scene, first candidate IK and the safety limits accept. `found`: the detector's
+        instances, `instances`: the same renumbered from 1."""
         c_theta = self.cfg.system.perception.c_theta
         ranked = grasp_order(instances, c_theta)
         if not ranked:
             return None, f"no instance scores >= C_theta={c_theta}", None
-        scene = getattr(self.detector, "scene_cloud", lambda: None)()
-        if scene is None:
-            scene = scene_from_cloud(cloud.p_base, instances, self.area.min_m, self.area.max_m,
-                                     self.params.voxel_size_m)
-        # renumbered instances: the detector's scene labels carry its own ids (from 0)
+        scene = observed_scene(self.detector, cloud.p_base, found, self.area.min_m, self.area.max_m,
+                               self.params.voxel_size_m)
+        # labelled with the detector's ids (from 0): renumbered as the instances are
         scene = dataclasses.replace(scene, label=np.where(scene.label >= 0, scene.label + 1, -1))
         plan = plan_grasps(scene, ranked, self.detector.table_plane(), self.geometry, self.params,
                            stop_at_first=False)
@@ -142,8 +142,7 @@ class FrameDetector:
     def _unreachable(self, grasp: GraspCandidate) -> str | None:
         """Why the arm could not take `grasp` from home (None: it could): the pre-grasp
         above the object and the grasp itself, as the cell plans its approach."""
-        T_pre = grasp.T_base_tcp.copy()
-        T_pre[2, 3] = grasp.top_z_m + self.cfg.system.motion.approach_height_m
+        T_pre = pregrasp_pose(grasp, self.cfg.system.motion.approach_height_m)
         for T in (T_pre, grasp.T_base_tcp):
             problem = self.safety.check_pose(T)
             if problem:
@@ -194,13 +193,7 @@ def overlay_png(path: Path, frame: Frame, labels: np.ndarray, instances: list[In
             draw.text((float(np.median(u)), float(np.median(v))), f"{inst.instance_id}:{inst.score:.2f}",
                       fill=(255, 255, 255), stroke_width=2, stroke_fill=(0, 0, 0))
     if grasp is not None:
-        tcp = grasp.T_base_tcp[:3, 3]
-        closing = grasp.T_base_tcp[:3, 0]  # tool x: the jaws close along it
-        along = np.cross([0.0, 0.0, 1.0], closing)
-        half = (grasp.preshape_width_m or grasp.width_m + 0.02) / 2
-        for sgn in (-1, 1):
-            ends = np.array([tcp + sgn * half * closing - 0.012 * along,
-                             tcp + sgn * half * closing + 0.012 * along])
+        for ends in jaw_marks(grasp):
             a, b = _project(ends, T_base_cam, frame.K)
             draw.line([tuple(a), tuple(b)], fill=(255, 255, 255), width=4)
     im.save(path)

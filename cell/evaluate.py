@@ -89,9 +89,7 @@ def _override_problem(err: dict) -> str:
 
 def _timed_detect(detector, frame, T_base_cam: np.ndarray, area, stages: dict) -> None:
     """Deproject + detect one frame; its per-stage wall times (ms) and the pick area's
-    voxel count appended to `stages`."""
-    from perception.baseline import crop_cloud, voxel_downsample
-
+    voxel count (the detector's own voxel cloud) appended to `stages`."""
     k = frame.intrinsics
     t0 = time.perf_counter()
     cloud = frame_to_cloud(frame.depth_m, frame.K, T_base_cam, frame.color,
@@ -103,8 +101,7 @@ def _timed_detect(detector, frame, T_base_cam: np.ndarray, area, stages: dict) -
                "total": (t2 - t0) * 1e3}
     for name, v in timings.items():
         stages.setdefault(name, []).append(v)
-    p, idx = crop_cloud(cloud, area.min_m, area.max_m)
-    stages.setdefault("voxels", []).append(len(voxel_downsample(p[idx], detector.params.voxel_size_m)[0]))
+    stages.setdefault("voxels", []).append(len(detector.scene_cloud().p_base))
 
 
 def _percentiles(stages: dict) -> dict:

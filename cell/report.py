@@ -31,6 +31,19 @@ class RunRecorder:
         self._cycles.close()
 
 
+def jaw_marks(grasp) -> np.ndarray:
+    """(2, 2, 3): for each jaw, a 24 mm mark along it at the TCP's height (base frame),
+    about the TCP (a rim grasp's is off the object's centre), 10 mm outside the object
+    or at the rim grasp's pre-shape."""
+    T = np.asarray(grasp.T_base_tcp, dtype=float)
+    tcp, closing = T[:3, 3], T[:3, 0]  # tool x: the jaws close along it
+    along = np.cross([0.0, 0.0, 1.0], closing)
+    preshape = grasp.preshape_width_m
+    half = grasp.width_m / 2 + 0.01 if preshape is None else preshape / 2
+    return np.array([[tcp + sgn * half * closing - 0.012 * along,
+                      tcp + sgn * half * closing + 0.012 * along] for sgn in (-1, 1)])
+
+
 def top_view_png(path: Path, p_base: np.ndarray, instances, chosen_id: int | None, grasp,
                  ws_min: np.ndarray, ws_max: np.ndarray, title: str, px_per_m: float = 800.0) -> None:
     """Top view of the cloud in the base frame (x up the image, y to the left), each
@@ -65,16 +78,8 @@ def top_view_png(path: Path, p_base: np.ndarray, instances, chosen_id: int | Non
         draw.text((u + 6, v - 6), f"{mark}{inst.score:.2f}", fill=(255, 255, 255))
     if grasp is not None:
         c = np.asarray(grasp.center_base)
-        closing = np.array([np.cos(grasp.yaw_rad), np.sin(grasp.yaw_rad)])
-        along = np.array([-closing[1], closing[0]])
-        # the jaws about the TCP: a rim grasp's off the object's centre, at its pre-shape
-        tcp = np.asarray(grasp.T_base_tcp)[:2, 3]
-        preshape = grasp.preshape_width_m
-        half = grasp.width_m / 2 + 0.01 if preshape is None else preshape / 2
-        for sgn in (-1, 1):
-            a = to_px(tcp + sgn * half * closing - 0.012 * along)
-            b = to_px(tcp + sgn * half * closing + 0.012 * along)
-            draw.line([tuple(a), tuple(b)], fill=(255, 255, 255), width=4)
+        for a, b in jaw_marks(grasp):
+            draw.line([tuple(to_px(a[:2])), tuple(to_px(b[:2]))], fill=(255, 255, 255), width=4)
         u, v = to_px(c[:2])
         draw.ellipse([u - 4, v - 4, u + 4, v + 4], outline=(255, 255, 255), width=2)
     draw.text((6, 6), title, fill=(255, 255, 255))

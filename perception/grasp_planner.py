@@ -279,6 +279,16 @@ def scene_from_cloud(p_base: np.ndarray, instances: Sequence[Instance], box_min_
     return scene_from_voxels(voxels, voxel_of_point, idx, len(p), instances)
 
 
+def observed_scene(detector, p_base: np.ndarray, instances: Sequence[Instance],
+                   box_min_m: np.ndarray, box_max_m: np.ndarray, voxel_size_m: float) -> SceneCloud:
+    """The voxel cloud `detector` saw in its latest detect(), labelled with `instances`
+    (its own `scene_cloud()`); for a detector that keeps none, `scene_from_cloud`."""
+    scene = getattr(detector, "scene_cloud", lambda: None)()
+    if scene is None:
+        scene = scene_from_cloud(p_base, instances, box_min_m, box_max_m, voxel_size_m)
+    return scene
+
+
 def obstacle_points(scene: SceneCloud, table: TablePlane, band_m: float) -> np.ndarray:
     """Indices of the scene points more than `band_m` above the table: everything a
     gripper box can hit. Table points are left to the fingertips' own table bound (they
