@@ -52,6 +52,7 @@ from scipy.spatial import ConvexHull
 
 from hal.specs import GripperSpec
 from simulators.geometry import signed_volume
+from simulators.library import LIBRARY_PREFIX
 from simulators.world import SimObject, World
 
 if TYPE_CHECKING:
@@ -126,10 +127,15 @@ MATERIALS: dict[str, Material] = {
     "snack_box": Material(250.0, 0.5, grip=0.7),
     "soap_bar": Material(1000.0, 0.35, grip=0.5),
 }
+# Library objects (simulators/library.py, kinds lib_NNN) by their kind's prefix: solid
+# moulded plastic (PP / ABS, 900-1050 kg/m³), as toys and small parts are.
+LIBRARY_MATERIAL = Material(950.0, 0.45, grip=0.6)
 STATIC_FRICTION = 0.5
 
 
 def material_of(kind: str) -> Material:
+    if kind.startswith(LIBRARY_PREFIX):
+        return LIBRARY_MATERIAL
     return MATERIALS.get(kind, WOOD)
 
 

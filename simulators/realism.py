@@ -2,9 +2,9 @@
 
 The twins are easier than the real world: each object has one saturated hue, nothing is
 printed, the table is one colour, nothing but the table lies in the pick area, and the depth
-noise has no mixed-depth pixels, shadows or material-dependent losses. `Realism` switches
-five effects, each on its own (all off by default, which leaves every world and frame
-exactly as without the knob):
+noise has no mixed-depth pixels, shadows or material-dependent losses, and the unseen
+objects are a few dozen shapes. `Realism` switches six effects, each on its own (all off
+by default, which leaves every world and frame exactly as without the knob):
 
 - `print`: objects get product-like base colours (any hue, some grey, black or white) and
   print in several inks: patches, a band of stripes and rows of text-like dark marks
@@ -19,7 +19,10 @@ exactly as without the knob):
 - `sensor`: the camera's own artefacts (`DepthArtefacts` from the camera file's `artefacts:`
   section): stereo flying pixels, occlusion shadows and speckle (D455), no return on dark
   and on mirror-like glossy surfaces (AiNSTEC structured light); the surfaces' gloss is set
-  with the scene (`assign_gloss`).
+  with the scene (`assign_gloss`);
+- `library`: in scenarios 2–5, unseen objects are replaced by objects of a wide library
+  (simulators/library.py: pybullet's procedural objects, with a held-out split), laid out
+  by the same rules; this one changes the layout, as the objects themselves change.
 
 make_world(scenario, seed, realism) applies the scene effects and keeps the realism in
 World.realism; the camera twin reads `world.realism.sensor` to apply the artefacts. Every
@@ -38,7 +41,8 @@ from scipy import ndimage
 
 from hal.specs import DepthArtefacts
 
-EFFECTS = ("print", "one_colour", "table", "background", "sensor")
+# New effects go last: an effect's index numbers its random stream.
+EFFECTS = ("print", "one_colour", "table", "background", "sensor", "library")
 _REALISM_STREAM = 7100  # random streams of the effects: (seed, scenario, this, effect index)
 ONE_COLOUR_SHARE = 1 / 3  # scenes whose objects share one colour (with one_colour on)
 NEAR_IDENTICAL_SHARE = 0.5  # of those, scenes with two near-identical colours instead of one
@@ -58,6 +62,7 @@ class Realism:
     table: bool = False
     background: bool = False
     sensor: bool = False
+    library: bool = False
 
     OFF: ClassVar[Realism]
     ON: ClassVar[Realism]

@@ -10,7 +10,10 @@ A `Realism` (simulators/realism.py) other than OFF is applied to the finished sc
 its own random streams, so the objects stand where they stand without it: print, one-colour
 scenes and the table's texture change colours; `background` adds structure in free space
 (BACKGROUND_KINDS: a base plate over the edge of the objects' area, cables on the table, a
-storage box beyond it, a wall behind the table) to World.static.
+storage box beyond it, a wall behind the table) to World.static. `library` alone acts during
+the layout: in scenarios 2–5 it hands some unseen kinds' places to library objects of one
+split (simulators/library.py: StandIns; supports and the long can stay), laid out by the
+same rules, so with it on the layout is another one.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from scipy.spatial.transform import Rotation
 from simulators import shapes
 from simulators.geometry import (PENETRATION_TOL_M, TriMesh, convex_polygon_distance,
                                  footprint_xy, interpenetration_depth, objects_touching)
+from simulators.library import SPLITS, StandIns
 from simulators.realism import (Realism, assign_gloss, effect_rng, hsv_rgb, one_colour_palette,
                                 print_inks, printed_surface, product_colour, table_surface)
 from simulators.shapes import Shape, make_shape
@@ -128,7 +132,12 @@ class _Layout:
     R_base_table: np.ndarray
     world: World
     rng: np.random.Generator
+    stand_ins: StandIns | None = None  # realism `library`
     placed: list[_Placed] = field(default_factory=list)
+
+    def unseen(self, kinds: list[str]) -> list[str]:
+        """Unseen kinds as drawn, some replaced by library kinds when `library` is on."""
+        return kinds if self.stand_ins is None else self.stand_ins(kinds)
 
     def _candidate(self, shape: Shape, T_base_obj: np.ndarray) -> SimObject:
         return SimObject(obj_id=len(self.placed), kind=shape.kind, seen=shape.seen,
@@ -230,13 +239,14 @@ def _seen_apart(layout: _Layout) -> bool:
 
 def _everyday(layout: _Layout) -> bool:
     n = int(layout.rng.integers(4, 7))
-    return _spread(layout, list(layout.rng.choice(EVERYDAY_KINDS, n, replace=False)), UNSEEN_GAP_M)
+    kinds = list(layout.rng.choice(EVERYDAY_KINDS, n, replace=False))
+    return _spread(layout, layout.unseen(kinds), UNSEEN_GAP_M)
 
 
 def _varied(layout: _Layout) -> bool:
     n = int(layout.rng.integers(5, 8))
     others = list(layout.rng.choice(VARIED_KINDS, n - 1, replace=False))
-    return _spread(layout, ["long_can", *others], UNSEEN_GAP_M)
+    return _spread(layout, ["long_can", *layout.unseen(others)], UNSEEN_GAP_M)
 
 
 def _stacked(layout: _Layout, scenario: int, pool: tuple[str, ...]) -> bool:
@@ -246,7 +256,7 @@ def _stacked(layout: _Layout, scenario: int, pool: tuple[str, ...]) -> bool:
     n = int(rng.integers(5, 8))
     n_top = math.ceil(0.3 * n / 2) + int(rng.integers(0, 2))
     supports = list(rng.choice(STACK_SUPPORT_KINDS[scenario], n_top))
-    ground = supports + list(rng.choice(pool, n - 2 * n_top))
+    ground = supports + layout.unseen(list(rng.choice(pool, n - 2 * n_top)))
     if not _spread(layout, ground, UNSEEN_GAP_M):
         return False
     return _stack(layout, STACK_TOP_KINDS[scenario], n_top, UNSEEN_GAP_M / 2)
@@ -262,7 +272,7 @@ def _stack(layout: _Layout, top_kinds: Sequence[str], n_top: int, min_gap_m: flo
         if not carriers:
             return False
         support, support_shape = carriers.pop()
-        top = make_shape(str(rng.choice(top_kinds)))
+        top = make_shape(layout.unseen([str(rng.choice(top_kinds))])[0])
         obj = layout.on_top(top, support, support_shape, min_gap_m)
         if obj is None:
             return False
@@ -366,16 +376,17 @@ def _distinct_colours(n: int, rng: np.random.Generator) -> list[tuple[int, int, 
 
 
 def _generate(scenario: int, seed: int, build: Callable[[_Layout], bool],
-              meets_targets: Callable[[World], bool], what: str, realism: Realism) -> World:
-    """A world on a freshly tilted table: layouts from `build` until one meets the targets,
-    then the scene effects of `realism`."""
+              meets_targets: Callable[[World], bool], what: str, realism: Realism,
+              stand_ins: StandIns | None = None) -> World:
+    """A world on a freshly tilted table: layouts from `build` (with `stand_ins` for
+    its unseen kinds) until one meets the targets, then the scene effects of `realism`."""
     rng = np.random.default_rng([seed, scenario])
     R_base_table = _table_rotation(rng)
     world = World(table_normal=R_base_table[:, 2].copy(), table_point=TABLE_POINT_M.copy(),
                   seed=seed, scenario=scenario)
     world.static = _static_structure(world, R_base_table)
     for _ in range(_MAX_SCENE_ATTEMPTS):
-        layout = _Layout(R_base_table, world, rng)
+        layout = _Layout(R_base_table, world, rng, stand_ins)
         if not build(layout):
             continue
         world.objects = [p.obj for p in layout.placed]
@@ -388,14 +399,20 @@ def _generate(scenario: int, seed: int, build: Callable[[_Layout], bool],
     raise ScenarioError(f"{what}, seed {seed}: no valid scene after {_MAX_SCENE_ATTEMPTS} attempts")
 
 
-def make_world(scenario: int, seed: int, realism: Realism = Realism.OFF) -> World:
+def make_world(scenario: int, seed: int, realism: Realism = Realism.OFF,
+               split: str = "eval") -> World:
     """The scene of `scenario` (see SCENARIOS) for `seed` with the scene effects of
-    `realism` (the same objects in the same places whatever it is); identical for
-    identical inputs."""
+    `realism` (the same objects in the same places whatever it is, but for `library`,
+    whose objects come from the library's `split`: "eval", held out, unless it is
+    training data, "train"); identical for identical inputs."""
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario}; expected one of {sorted(SCENARIOS)}")
+    if split not in SPLITS:
+        raise ValueError(f"unknown library split {split!r}; expected one of {', '.join(SPLITS)}")
+    stand_ins = StandIns(split, effect_rng(seed, scenario, "library")) if realism.library else None
     return _generate(scenario, seed, lambda layout: _build(scenario, layout),
-                     lambda world: _meets_targets(scenario, world), f"scenario {scenario}", realism)
+                     lambda world: _meets_targets(scenario, world), f"scenario {scenario}", realism,
+                     stand_ins)
 
 
 def make_boxes_world(seed: int, realism: Realism = Realism.OFF) -> World:

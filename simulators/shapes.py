@@ -322,6 +322,11 @@ SHAPE_BUILDERS: dict[str, Callable[[], Shape]] = {
 
 
 def make_shape(kind: str) -> Shape:
+    """The shape of `kind`: one of SHAPE_BUILDERS or a library kind (simulators/library.py)."""
+    from simulators.library import LIBRARY_PREFIX, library_shape  # it builds on this module
+
+    if kind.startswith(LIBRARY_PREFIX):
+        return library_shape(kind)
     try:
         return SHAPE_BUILDERS[kind]()
     except KeyError:

@@ -43,6 +43,12 @@ FRAMES_BEFORE_THE_KNOB = {
     (1, 2, 3, AINSTEC_SMALL): "5245b5a65011bd25",
     (1, 5, 1, AINSTEC_SMALL): "059eac6d6c6dff15",
 }
+# The same with every effect but `library` on, rendered before `library` existed.
+ALL_BUT_LIBRARY = Realism(print=True, one_colour=True, table=True, background=True, sensor=True)
+FRAMES_BEFORE_THE_LIBRARY = {
+    (2, 3, 2, D455_SMALL): "7a97b7f736540005",
+    (1, 5, 0, AINSTEC_SMALL): "4ab9d8e531c3ee7e",
+}
 
 
 @lru_cache(maxsize=None)
@@ -97,6 +103,7 @@ def test_parse_names_effects_and_refuses_unknown_ones():
     assert Realism.parse(" ON ") == Realism.ON
     assert all(getattr(Realism.ON, e) for e in EFFECTS)
     assert Realism.parse("print,sensor") == Realism(print=True, sensor=True)
+    assert Realism.parse("library") == Realism(library=True) and Realism.ON.library
     assert str(Realism(print=True, sensor=True)) == "print,sensor"
     assert str(Realism.ON) == "on" and str(Realism.OFF) == "off"
     for bad, name in (("print,shadows", "'shadows'"), ("on,print", "'on'"), ("", "''")):
@@ -119,17 +126,27 @@ def test_realism_off_renders_the_frames_of_before(key):
     spec = _spec(n, intrinsics)
     default = _capture(make_world(scenario, seed), spec, n, seed)
     off = _capture(make_world(scenario, seed, Realism.OFF), spec, n, seed)
-    assert _digest(*default) == _digest(*off) == FRAMES_BEFORE_THE_KNOB[key]
+    train = _capture(make_world(scenario, seed, Realism.OFF, split="train"), spec, n, seed)
+    assert _digest(*default) == _digest(*off) == _digest(*train) == FRAMES_BEFORE_THE_KNOB[key]
+
+
+@pytest.mark.parametrize("key", list(FRAMES_BEFORE_THE_LIBRARY),
+                         ids=lambda k: f"system{k[0]}-s{k[1]}-seed{k[2]}")
+def test_library_off_renders_the_realism_frames_of_before(key):
+    n, scenario, seed, intrinsics = key
+    frame = _capture(make_world(scenario, seed, ALL_BUT_LIBRARY), _spec(n, intrinsics), n, seed)
+    assert _digest(*frame) == FRAMES_BEFORE_THE_LIBRARY[key]
 
 
 def test_realism_keeps_the_objects_where_they_stand():
-    """The effects draw from their own streams after the layout: same objects, same poses."""
-    for scenario in (2, 6):
-        off, on = make_world(scenario, 4), make_world(scenario, 4, Realism.ON)
+    """The effects draw from their own streams after the layout: same objects, same poses
+    (all but `library`, which changes the unseen objects only: not scenario 6's blocks)."""
+    for scenario, knob in ((2, ALL_BUT_LIBRARY), (6, Realism.ON)):
+        off, on = make_world(scenario, 4), make_world(scenario, 4, knob)
         assert [o.kind for o in off.objects] == [o.kind for o in on.objects]
         for a, b in zip(off.objects, on.objects):
             np.testing.assert_array_equal(a.T_base_obj, b.T_base_obj)
-        assert off.realism == Realism.OFF and on.realism == Realism.ON
+        assert off.realism == Realism.OFF and on.realism == knob
 
 
 def test_each_effect_draws_from_its_own_stream():
