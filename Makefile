@@ -3,7 +3,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 SETUP_STAMP := $(VENV)/.cdrgp-installed
 
-.PHONY: setup demo test test-fast model clean
+.PHONY: setup demo test test-fast model model-open clean
 
 $(SETUP_STAMP): pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
@@ -26,6 +26,16 @@ model: $(SETUP_STAMP)
 	$(VENV)/bin/cell dataset generate --camera ainstec_pro_l_200 --scenes 40 --seed 100000 --out data/boxes/val
 	$(VENV)/bin/cell train --config configs/perception/boxes.yaml
 	cp runs/perception/boxes/model.pt models/boxes/policy.pt
+
+# Generate the AiNSTEC open sets (scenarios 1-6 mixed, realism on, camera jitter) and train the
+# class-agnostic models/open/policy.pt (~45-60 min alone on 2 cores; configs/perception/open.yaml).
+model-open: $(SETUP_STAMP)
+	$(VENV)/bin/cell dataset generate --camera ainstec_pro_l_200 --kind open --realism on --jitter --scenes 640 --seed 10000 --workers 2 --out data/open/train
+	$(VENV)/bin/cell dataset generate --camera ainstec_pro_l_200 --kind open --realism on --jitter --scenes 40 --seed 110000 --workers 2 --out data/open/val
+	mkdir -p runs/perception/open models/open
+	$(VENV)/bin/cell train --config configs/perception/open.yaml > runs/perception/open/report.json
+	cp runs/perception/open/model.pt models/open/policy.pt
+	cp runs/perception/open/report.json models/open/train_report.json
 
 clean:
 	rm -rf runs .pytest_cache

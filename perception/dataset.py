@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import re
+import zipfile
 from itertools import combinations
 from pathlib import Path
 from typing import Any, Iterator, Mapping
@@ -23,6 +24,9 @@ FORMAT = "cdrgp-boxes-v1"
 CLASSES: tuple[str, ...] = ("background", "block_25x25x25", "block_50x25x25", "block_75x25x25",
                             "block_50x50x25", "block_50x25x50")
 BACKGROUND_CLASS = 0
+# The semantic outputs of a class-agnostic network (training's `data.class_agnostic`): every
+# labelled object, seen or unseen, is "object".
+AGNOSTIC_CLASSES: tuple[str, ...] = ("background", "object")
 
 
 def class_sizes_m(classes: tuple[str, ...] = CLASSES) -> np.ndarray:
@@ -40,6 +44,13 @@ UNSEEN_LABEL = 255  # semantic label of objects of no training class (evaluation
 BACKGROUND_INSTANCE = -1
 META_FILE = "meta.json"
 BOXES_KIND = "boxes"
+# An "open" set mixes the scenarios: each scene's is drawn from its world seed (open_scenario).
+OPEN_KIND = "open"
+# simulators.scenarios.SCENARIOS' numbers (tests/test_open_model.py keeps the two in step).
+OPEN_SCENARIOS: tuple[int, ...] = (1, 2, 3, 4, 5, 6)
+# Random stream of the draw, apart from the worlds' (seed, 0..6), the camera jitter's
+# (seed, 1000) and the realism effects' (seed, scenario, 7100, effect).
+_OPEN_STREAM = 7200
 
 # name -> (dtype, shape); None stands for the scene's number of points N.
 SCENE_ARRAYS: dict[str, tuple[np.dtype, tuple[int | None, ...]]] = {
@@ -59,7 +70,7 @@ _META_REQUIRED: dict[str, tuple[tuple[type, ...], str]] = {
     "kind": ((str,), "a string"), "seeds": ((list,), "a list"), "n_scenes": ((int,), "an integer"),
 }
 _META_OPTIONAL = {"camera_pose_jitter": ((bool,), "true or false")}
-_KIND_RE = re.compile(r"boxes|scenario([1-9][0-9]*)")
+_KIND_RE = re.compile(r"boxes|open|scenario([1-9][0-9]*)")
 
 
 class DatasetError(PerceptionError):
@@ -70,11 +81,21 @@ def scene_path(directory: str | Path, index: int) -> Path:
     return Path(directory) / f"scene_{index:05d}.npz"
 
 
-def scenario_of_kind(kind: str) -> int:
-    """The per-scene `scenario` value of a set kind: 0 for "boxes", N for "scenarioN"."""
+def open_scenario(seed: int) -> int:
+    """The scenario of world seed `seed` in an "open" set: uniform over OPEN_SCENARIOS,
+    drawn from the generator seeded (seed, 7200), so a scene depends on its seed only."""
+    return OPEN_SCENARIOS[int(np.random.default_rng([seed, _OPEN_STREAM])
+                              .integers(len(OPEN_SCENARIOS)))]
+
+
+def scenario_of(kind: str, seed: int) -> int:
+    """The `scenario` value of the scene of world seed `seed` in a set of `kind`: 0 for
+    "boxes", N for "scenarioN", open_scenario(seed) for "open"."""
     m = _KIND_RE.fullmatch(kind) if isinstance(kind, str) else None
     if m is None:
-        raise DatasetError(f"kind must be 'boxes' or 'scenario<N>', got {kind!r}")
+        raise DatasetError(f"kind must be 'boxes', 'open' or 'scenario<N>', got {kind!r}")
+    if kind == OPEN_KIND:
+        return open_scenario(seed)
     return int(m.group(1)) if m.group(1) else 0
 
 
@@ -103,10 +124,9 @@ def validate_meta(meta: Any, where: str = "meta.json") -> None:
     if meta["classes"] != list(CLASSES):
         raise DatasetError(f"{where}: classes {meta['classes']} differ from this build's "
                            f"{list(CLASSES)}")
-    try:
-        scenario_of_kind(meta["kind"])
-    except DatasetError as exc:
-        raise DatasetError(f"{where}: {exc}") from None
+    if _KIND_RE.fullmatch(meta["kind"]) is None:
+        raise DatasetError(f"{where}: kind must be 'boxes', 'open' or 'scenario<N>', "
+                           f"found {meta['kind']!r}")
     seeds = meta["seeds"]
     if not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
         raise DatasetError(f"{where}: seeds must be integers")
@@ -184,20 +204,26 @@ def load_scene(path: str | Path) -> dict[str, np.ndarray]:
 def iter_scenes(directory: str | Path) -> Iterator[dict[str, np.ndarray]]:
     """The scenes of a set in order, each checked against the seed and kind in meta.json."""
     meta = load_meta(directory)
-    scenario = scenario_of_kind(meta["kind"])
     for i, seed in enumerate(meta["seeds"]):
         path = scene_path(directory, i)
         scene = load_scene(path)
-        if int(scene["seed"]) != seed or int(scene["scenario"]) != scenario:
+        if int(scene["seed"]) != seed or int(scene["scenario"]) != scenario_of(meta["kind"], seed):
             raise DatasetError(f"{path}: seed {int(scene['seed'])}, scenario {int(scene['scenario'])} "
                                f"but meta.json says seed {seed}, kind {meta['kind']!r}")
         yield scene
 
 
 def save_scene(path: str | Path, scene: Mapping[str, np.ndarray]) -> None:
-    """Validate and write one scene file."""
+    """Validate and write one scene file: an npz (np.load reads it) whose bytes depend on
+    the arrays only; np.savez stamps each member with the time of writing, so a set
+    generated twice would differ."""
     validate_scene(scene, str(path))
-    np.savez_compressed(path, **scene)
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, value in scene.items():
+            member = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            member.compress_type = zipfile.ZIP_DEFLATED
+            with z.open(member, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
 
 
 def save_meta(directory: str | Path, meta: dict) -> None:
@@ -209,11 +235,15 @@ def save_meta(directory: str | Path, meta: dict) -> None:
 
 def check_disjoint_seeds(*directories: str | Path) -> None:
     """Raise DatasetError when two sets hold the same world: the same kind and world seed
-    (a boxes world and a scenario world of one seed are different scenes)."""
+    (a boxes world and a scenario world of one seed are different scenes; an open set's
+    scene is the world of its drawn scenario)."""
+    def world(kind: str, seed: int) -> tuple[str, int]:
+        return (f"scenario{open_scenario(seed)}" if kind == OPEN_KIND else kind), seed
+
     worlds = {}
     for d in directories:
         meta = load_meta(d)
-        worlds[Path(d)] = {(meta["kind"], seed) for seed in meta["seeds"]}
+        worlds[Path(d)] = {world(meta["kind"], seed) for seed in meta["seeds"]}
     for (a, wa), (b, wb) in combinations(worlds.items(), 2):
         shared = sorted(wa & wb)
         if shared:

@@ -44,6 +44,8 @@ every candidate's frame together):
     `plan_grasps`       every instance, the reasons of every rejected family, and the
                         ranking (`grasp_selection`: "sc_order" = Alg. 1's SC order among
                         instances with a feasible grasp; "combined" = SC × quality)
+    `pair_fallback`     only when no instance has a feasible grasp: an instance and the
+                        neighbour between its jaws planned as one object
 
 Measured effect (`cell bench sim`-style runs, scenarios 2–6 × seeds 0–4, geometric twin;
 objects cleared of 144 and grasp attempts, System I / System II; all stages: 139 in 152 /
@@ -936,6 +938,53 @@ def candidate_of(grasps: GraspSet, i: int, inst: Instance, gripper: GripperGeome
                           checks=checks, preshape_width_m=preshape)
 
 
+def pair_fallback(scene: SceneCloud, obstacles: np.ndarray, plans: Sequence[InstancePlan],
+                  table: TablePlane, gripper: GripperGeometry, params: PerceptionParams,
+                  failed: Sequence[FailedGrasp] = ()) -> list[tuple[int, float, GraspCandidate]]:
+    """When no instance has a feasible grasp: the first instance (SC order) that can be
+    grasped together with the neighbour most often "between the jaws" of its candidates,
+    the two planned as one object. Such a pair is one object cut in two by perception (a
+    box cut along its print, a split-off face) or two touching objects whose gap takes no
+    pad (lifted together, both land in the bin). Pool rows as plan_grasps's; the chosen
+    candidate's checks name the partner (`pair_with`). Effect: in a trial of a 100 mm-deep
+    bin (MuJoCo, System II scenario 6 seed 1, whose run took another course than with the
+    shipped bin) three touching blocks left on the table were seen as four instances, each
+    part blocking the other: the run ended with 3 of 8 objects left; with the fallback it
+    cleared all 8 in 7 attempts (one pair). It never runs while any instance has a
+    feasible grasp, so runs that end with nothing graspable left are the only ones it
+    changes."""
+    by_id = {p.instance.instance_id: p.instance for p in plans}
+    for rank, plan in enumerate(plans):
+        g = plan.grasps
+        if g is None:
+            continue
+        partners = g.blocker[(g.reason == BETWEEN) & (g.blocker >= 0)]
+        if not len(partners):
+            continue
+        a = plan.instance
+        b = by_id.get(int(np.bincount(partners).argmax()))
+        if b is None:  # the neighbour is no candidate for picking (SC below C_θ)
+            continue
+        label = np.where(scene.label == b.instance_id, a.instance_id, scene.label)
+        n = a.n_points + b.n_points
+        pair = replace(a, point_idx=np.concatenate([a.point_idx, b.point_idx]), n_points=n,
+                       center_base=(a.n_points * np.asarray(a.center_base)
+                                    + b.n_points * np.asarray(b.center_base)) / n)
+        grasps = plan_instance(replace(scene, label=label), obstacles, pair, table, gripper,
+                               params, failed)
+        if grasps is None or not np.any(grasps.feasible):
+            continue
+        ok = np.flatnonzero(grasps.feasible)
+        best = ok[np.argsort(-grasps.quality[ok], kind="stable")][:MAX_CANDIDATES_REPORTED]
+        rows = []
+        for i in best:
+            c = candidate_of(grasps, i, pair, gripper, params)
+            c.checks["pair_with"] = b.instance_id
+            rows.append((rank, float(grasps.quality[i]), c))
+        return rows
+    return []
+
+
 def plan_grasps(scene: SceneCloud, instances: Sequence[Instance], table: TablePlane,
                 gripper: GripperGeometry, params: PerceptionParams,
                 failed: Sequence[FailedGrasp] = (), selection: str | None = None,
@@ -986,6 +1035,10 @@ def plan_grasps(scene: SceneCloud, instances: Sequence[Instance], table: TablePl
                      else grasps.quality[i])
             pool.append((rank, float(value), candidate_of(grasps, i, inst, gripper, params)))
         timings[f"instance {inst.instance_id}"] = (time.perf_counter() - t1) * 1e3
+    if not pool and not remaining:
+        t1 = time.perf_counter()
+        pool = pair_fallback(scene, obstacles, plans, table, gripper, params, failed)
+        timings["pairs"] = (time.perf_counter() - t1) * 1e3
     if selection == "combined":
         pool.sort(key=lambda r: (-r[1], r[0]))
     else:

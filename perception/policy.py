@@ -14,6 +14,8 @@ SSGC-Seg foreground (eq. 1–2) → Geo-Clustering → ScoreNet‡ (eq. 5).
 The network is anything with `predict(xyz) -> prediction` (fields `sem_prob` (N, M) and
 `offset_m` (N, 3)) and `score_proposals(prediction, proposals) -> S_f (K,)`, as
 perception.nn.PolicyNet (docs/PERCEPTION_CONTRACTS.md); nothing here imports torch.
+A class-agnostic network (`classes` AGNOSTIC_CLASSES: background / object) serves every
+method but the closed-set ones, which cluster each block class apart.
 """
 
 from __future__ import annotations
@@ -30,13 +32,14 @@ from perception.baseline import (REFINE_SAMPLE, TablePlaneMemory, crop_cloud, fi
 from perception.clustering import (closed_set_pbnet, closed_set_pointgroup, pbnet_cluster,
                                    pointgroup_cluster, proposals_of)
 from perception.contact import cdrgp_cluster
-from perception.dataset import class_sizes_m
-from perception.errors import InvalidInput, PlaneNotFound, checked_points
+from perception.dataset import AGNOSTIC_CLASSES, class_sizes_m
+from perception.errors import InvalidCheckpoint, InvalidInput, PlaneNotFound, checked_points
 from perception.scoring import height_score, scorenet_ddagger
 from perception.ssgc import foreground_mask
 from perception.types import Instance, PerceptionParams, PointCloud, TablePlane
 
 METHODS = ("pointgroup", "pbnet", "cdrgp", "closed_pointgroup", "closed_pbnet")
+CLOSED_SET_METHODS = ("closed_pointgroup", "closed_pbnet")  # need the block classes
 # PointGroup's test-time NMS threshold: of two dual-set proposals overlapping by more
 # than this IoU, the one with the lower S_f is dropped.
 NMS_IOU = 0.3
@@ -85,6 +88,12 @@ class PolicyDetector(TablePlaneMemory):
                  seed: int = 0) -> None:
         if method not in METHODS:
             raise InvalidInput(f"unknown policy method {method!r}; expected one of {METHODS}")
+        if method in CLOSED_SET_METHODS and getattr(net, "classes", None) == list(AGNOSTIC_CLASSES):
+            raise InvalidCheckpoint(
+                f"{getattr(net, 'source', None) or 'the network'}: method {method!r} clusters "
+                f"each block class apart, but this network is class-agnostic (classes "
+                f"{list(AGNOSTIC_CLASSES)}); use pointgroup, pbnet or cdrgp with it, or a "
+                f"boxes checkpoint (models/boxes/policy.pt)")
         for name in ("voxel_size_m", "height_ref_m", "plane_distance_m", "pointgroup_radius_m",
                      "pbnet_radius_m", "pbnet_vote_radius_m", "shift_radius_m",
                      "contact_adjacency_m", "contact_bandwidth_m", "contact_veto_m",
@@ -170,6 +179,9 @@ class PolicyDetector(TablePlaneMemory):
             labels = pbnet_cluster(q, P.pbnet_radius_m, P.d_theta, P.pbnet_min_fraction,
                                    P.pbnet_vote_radius_m)
         else:
+            # The seen blocks' sizes whatever the net's classes: a class-agnostic net's
+            # training scenes hold those blocks too (scenarios 1 and 6), so its offsets
+            # part blocks in a row as the boxes net's do.
             labels = cdrgp_cluster(q, offset_m[fg_idx], P, class_sizes_m(), self._plane,
                                    None if rgb is None else rgb[fg_idx])
         return [fg_idx[members] for members in proposals_of(labels)]

@@ -491,3 +491,20 @@ def test_a_failed_grasp_is_retried_at_another_yaw_before_the_spot_is_given_up(tm
             same_place = math.dist(g["tcp_m"][:2], h["tcp_m"][:2]) <= PARAMS.grasp_retry_radius_m
             if same_place:
                 assert _jaw_gap_deg(g["yaw_rad"], h["yaw_rad"]) > PARAMS.grasp_retry_deg
+
+
+def test_a_block_cut_in_two_is_grasped_as_one_when_nothing_else_is_feasible():
+    """A 25 mm cube seen as two 12.5 x 25 mm halves: every closing on one half holds the
+    other between the jaws, so neither half alone has a feasible grasp; the pair fallback
+    plans the two as one object, closes across the whole cube and names the partner."""
+    left, right = box(0.0125, 0.025, 0.03, cx=-0.00625), box(0.0125, 0.025, 0.03, cx=0.00625)
+    scene, (a, b) = scene_of(left, right)
+    for alone in (plan(scene, [a]), plan(scene, [b])):  # the other half no candidate
+        assert not alone.choices
+        assert "between the jaws" in alone.rejected()[0]["reason"]
+    result = plan(scene, [a, b])
+    assert result.choices, result.rejected()
+    best = result.choices[0]
+    assert best.instance_id == a.instance_id and best.checks["pair_with"] == b.instance_id
+    assert best.width_m == pytest.approx(0.025, abs=0.004)  # the whole cube between the pads
+    assert "pairs" in result.timings_ms

@@ -148,6 +148,10 @@ class PolicyNet(nn.Module):
         self.score_head = nn.Sequential(nn.Linear(2 * f + 4, SCORE_HIDDEN), nn.ReLU(),
                                         nn.Linear(SCORE_HIDDEN, SCORE_HIDDEN), nn.ReLU(),
                                         nn.Linear(SCORE_HIDDEN, 1))
+        # Set by load_checkpoint: the file, and the names of the semantic outputs where the
+        # checkpoint records them (training does; older files hold the boxes classes).
+        self.source: str | None = None
+        self.classes: list[str] | None = None
 
     def config(self) -> dict:
         return {"num_classes": self.num_classes, "widths": list(self.widths),
@@ -278,4 +282,10 @@ def load_checkpoint(path: str | Path) -> tuple[PolicyNet, dict]:
         net.load_state_dict(data["state_dict"])
     except RuntimeError as exc:
         raise InvalidCheckpoint(f"{path}: weights do not fit the stored config ({exc})") from None
+    classes = data["extra"].get("classes")
+    if classes is not None and (not isinstance(classes, list) or len(classes) != net.num_classes
+                                or not all(isinstance(c, str) for c in classes)):
+        raise InvalidCheckpoint(f"{path}: extra.classes must name the {net.num_classes} semantic "
+                                f"outputs, found {classes!r}")
+    net.source, net.classes = str(path), classes
     return net, data["extra"]

@@ -1,5 +1,6 @@
 """Training of PolicyNet on the AiNSTEC "boxes" set (the paper trains its model on the seen
-rectangular blocks of one camera, then transfers it without retraining).
+rectangular blocks of one camera, then transfers it without retraining), or with
+`data.class_agnostic` on the "open" sets (configs/perception/open.yaml: background / object).
 
 One step: `batch_scenes` scenes, augmented (rotation about z, flip, scale, jitter) → UNet →
 semantic CE + offset L1 + direction loss (PointGroup), and from `score.start_step` on
@@ -17,7 +18,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,9 +28,10 @@ import numpy as np
 import torch
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from tqdm import tqdm
 
 from perception.clustering import pointgroup_cluster, proposals_of
-from perception.dataset import (BACKGROUND_INSTANCE, UNSEEN_LABEL, DatasetError,
+from perception.dataset import (AGNOSTIC_CLASSES, BACKGROUND_INSTANCE, UNSEEN_LABEL, DatasetError,
                                 check_disjoint_seeds, load_meta, load_scene, scene_path)
 from perception.errors import InvalidCheckpoint, InvalidInput
 from perception.nn.losses import offset_losses, score_loss, semantic_loss
@@ -55,7 +57,14 @@ class _Strict(BaseModel):
 class DataCfg(_Strict):
     train_dir: str
     val_dir: str
-    classes: list[str]
+    classes: list[str]  # the sets' classes (meta.json)
+    # Train the semantic head on AGNOSTIC_CLASSES: every labelled object, seen or unseen,
+    # is "object" (an open-world model); otherwise on `classes`, unseen objects ignored.
+    class_agnostic: bool = False
+
+    def net_classes(self) -> list[str]:
+        """Names of the network's semantic outputs."""
+        return list(AGNOSTIC_CLASSES) if self.class_agnostic else self.classes
 
 
 class ModelCfg(_Strict):
@@ -141,21 +150,25 @@ class Scene:
 
 @dataclass
 class SceneSet:
-    """A dataset folder, its scenes read on first use and kept."""
+    """A dataset folder, its scenes read on first use and kept; `class_agnostic`: semantic
+    labels AGNOSTIC_CLASSES' (1 on every object point, UNSEEN_LABEL ones included)."""
 
     directory: Path
     n_scenes: int
+    class_agnostic: bool = False
     _cache: dict[int, Scene] = field(default_factory=dict, init=False, repr=False)
 
     def scene(self, i: int) -> Scene:
         if i not in self._cache:
             s = load_scene(scene_path(self.directory, i))
-            self._cache[i] = Scene(s["xyz"].astype(np.float64), s["semantic"].astype(np.int64),
-                                   s["instance"].astype(np.int64))
+            instance = s["instance"].astype(np.int64)
+            semantic = ((instance != BACKGROUND_INSTANCE).astype(np.int64) if self.class_agnostic
+                        else s["semantic"].astype(np.int64))
+            self._cache[i] = Scene(s["xyz"].astype(np.float64), semantic, instance)
         return self._cache[i]
 
 
-def open_set(directory: str | Path, classes: list[str]) -> SceneSet:
+def open_set(directory: str | Path, classes: list[str], class_agnostic: bool = False) -> SceneSet:
     """A set of the training camera with the configured classes, or DatasetError."""
     meta = load_meta(directory)
     if meta["camera"] != TRAINING_CAMERA:
@@ -166,7 +179,7 @@ def open_set(directory: str | Path, classes: list[str]) -> SceneSet:
                            f"{classes}")
     if meta["n_scenes"] == 0:
         raise DatasetError(f"{directory}: the set holds no scenes")
-    return SceneSet(Path(directory), meta["n_scenes"])
+    return SceneSet(Path(directory), meta["n_scenes"], class_agnostic)
 
 
 def augment(xyz: np.ndarray, rng: np.random.Generator, cfg: AugmentCfg) -> np.ndarray:
@@ -347,15 +360,22 @@ def _progress(step: int, total: int, losses: dict[str, float], rate: float,
             f"{rate:.2f} steps/s ETA {int(eta_s // 60)}:{int(eta_s % 60):02d}")
 
 
-def train(config: str | Path | dict, resume: bool = False) -> dict:
+def _no_bar(total: int, desc: str, unit: str) -> tqdm:
+    return tqdm(total=total, disable=True)
+
+
+def train(config: str | Path | dict, resume: bool = False,
+          progress_bar: Callable[[int, str, str], tqdm] | None = None) -> dict:
     """Train (or, with `resume`, continue from the latest checkpoint) and return metrics:
     step, total_steps, finished, elapsed_s, steps_per_s, train (loss parts of the last log
     window), val (`evaluate`), checkpoint and model paths. `model.pt` in the checkpoint
-    dir, written when the schedule is complete, is the net for the detector."""
+    dir, written when the schedule is complete, is the net for the detector.
+    `progress_bar(total, desc, unit)` (cell.progress.bar): a bar over this invocation's
+    steps, the loss of each log window beside it, instead of a line per log window."""
     cfg = load_config(config)
     t = cfg.train
-    train_set = open_set(cfg.data.train_dir, cfg.data.classes)
-    val_set = open_set(cfg.data.val_dir, cfg.data.classes)
+    train_set = open_set(cfg.data.train_dir, cfg.data.classes, cfg.data.class_agnostic)
+    val_set = open_set(cfg.data.val_dir, cfg.data.classes, cfg.data.class_agnostic)
     check_disjoint_seeds(cfg.data.train_dir, cfg.data.val_dir)
     ckpt_dir = Path(t.checkpoint_dir)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -367,7 +387,8 @@ def train(config: str | Path | dict, resume: bool = False) -> dict:
 
     with _reproducible(t.threads):
         torch.manual_seed(t.seed)
-        net = PolicyNet(len(cfg.data.classes), cfg.model.widths, cfg.model.voxel_size_m,
+        classes = cfg.data.net_classes()
+        net = PolicyNet(len(classes), cfg.model.widths, cfg.model.voxel_size_m,
                         cfg.model.backend, cfg.model.blocks)
         opt = torch.optim.AdamW(net.parameters(), lr=t.lr, weight_decay=t.weight_decay)
         step = 0
@@ -392,12 +413,13 @@ def train(config: str | Path | dict, resume: bool = False) -> dict:
             path = ckpt_dir / f"ckpt_{step:07d}.pt"
             _save(net, path, {"step": step, "optimizer": opt.state_dict(),
                               "torch_rng": torch.get_rng_state(), "config": cfg.model_dump(),
-                              "val": metrics})
+                              "classes": classes, "val": metrics})
             for old in _checkpoints(ckpt_dir)[:-t.keep_checkpoints]:
                 old.unlink()
             return path
 
         net.train()
+        bar = (progress_bar or _no_bar)(stop - step, "train", "step")
         while step < stop:
             if t.max_minutes is not None and time.monotonic() - t0 > 60 * t.max_minutes:
                 break
@@ -414,18 +436,23 @@ def train(config: str | Path | dict, resume: bool = False) -> dict:
             opt.step()
             step += 1
             window.add(parts)
+            bar.update()
             if step % t.log_every == 0 or step == stop:
                 rate = (step - start_step) / max(time.monotonic() - t0, 1e-9)
                 last = window.means()
-                print(_progress(step, total, last, rate, (stop - step) / max(rate, 1e-9)),
-                      file=sys.stderr, flush=True)
+                if progress_bar is not None:
+                    bar.set_postfix(loss=f"{last['total']:.3f}")
+                else:
+                    print(_progress(step, total, last, rate, (stop - step) / max(rate, 1e-9)),
+                          file=sys.stderr, flush=True)
                 window = _Losses()
             if step % t.eval_every == 0 and step < stop:
                 metrics = evaluate(net, val_set, t.val_max_scenes)
                 net.train()
-                print(f"eval step {step}: {metrics}", file=sys.stderr, flush=True)
+                tqdm.write(f"eval step {step}: {metrics}", file=sys.stderr)  # above the bar
             if step % t.checkpoint_every == 0 and step < stop:
                 checkpoint()
+        bar.close()
 
         metrics = evaluate(net, val_set, t.val_max_scenes)
         elapsed = time.monotonic() - t0
@@ -434,7 +461,8 @@ def train(config: str | Path | dict, resume: bool = False) -> dict:
         model_path = None
         if finished:
             model_path = ckpt_dir / FINAL_MODEL
-            _save(net, model_path, {"step": step, "config": cfg.model_dump(), "val": metrics})
+            _save(net, model_path, {"step": step, "config": cfg.model_dump(), "classes": classes,
+                                    "val": metrics})
     return {"step": step, "total_steps": total, "finished": finished, "elapsed_s": elapsed,
             "steps_per_s": (step - start_step) / max(elapsed, 1e-9), "train": last,
             "val": metrics, "checkpoint": str(path),
