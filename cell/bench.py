@@ -14,6 +14,7 @@ import sys
 import tempfile
 import threading
 import time
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -21,6 +22,7 @@ import numpy as np
 
 from cell.config import load_system, with_cell
 from cell.control import ControlClient, Endpoint
+from cell.fanout import map_ordered
 from cell.runner import RunOptions, run_cell
 from cell.wiring import build_devices
 from hal.base import ArmState
@@ -38,35 +40,19 @@ def parse_range(text: str) -> list[int]:
 
 
 def bench_sim(configs: list[str], scenarios: list[int], seeds: list[int], speed_factor: float,
-              physics: str | None = None, overlap: bool = True) -> dict:
+              physics: str | None = None, overlap: bool = True, workers: int = 1,
+              ray_address: str | None = None) -> dict:
     """`physics` (geometric / mujoco, default each file's sim.physics): with mujoco each run
-    also reports the physics engine's counters (steps, wall time per attempt, outcomes)
-    and how many objects really landed in the bin. `overlap` False: capture at home only."""
-    logging.getLogger("cell").setLevel(logging.ERROR)
-    runs = []
-    for config in configs:
-        cfg = with_cell(load_system(config), overlap_capture=overlap)
-        for scenario in scenarios:
-            for seed in seeds:
-                devices = build_devices(cfg, sim=True, scenario=scenario, seed=seed,
-                                        speed_factor=speed_factor, physics=physics)
-                opts = RunOptions(True, scenario, seed, cfg.system.cell.max_cycles, speed_factor)
-                with tempfile.TemporaryDirectory() as out:
-                    r = run_cell(cfg, devices, opts, Path(out))
-                    cycles = [json.loads(line) for line in
-                              (Path(out) / "cycles.jsonl").read_text().splitlines() if line]
-                run = ({k: r[k] for k in ("scenario", "seed", "objects_total", "objects_picked",
-                                          "attempts", "end_state", "wall_s", "sim_s")}
-                       | {"config": config, "physics": physics or cfg.system.sim.physics,
-                          "objects_placed": devices.sim.objects_placed,
-                          # why attempts failed (the gripper twin's or physics' reason)
-                          "failures": [f"{c['outcome']}: {c.get('reason', '')}" for c in cycles
-                                       if c.get("outcome") in ("missed", "slipped")],
-                          "perception_ms_mean": round(sum(r["perception_ms"]) / max(1, len(r["perception_ms"])), 1),
-                          "planning_ms_mean": round(sum(r["planning_ms"]) / max(1, len(r["planning_ms"])), 1)})
-                if devices.sim.physics is not None:
-                    run["physics_counters"] = devices.sim.physics.counters()
-                runs.append(run)
+    also reports the physics engine's counters (steps, outcomes) and how many objects
+    really landed in the bin. `overlap` False: capture at home only. One task per run
+    (cell.fanout: `workers` processes or Ray at `ray_address`). Wall-clock figures, which
+    differ from run to run, are apart in `timing` (one entry per run, same order), so
+    `summary` and `runs` of a seeded sweep are the same however it ran."""
+    jobs = [(config, scenario, seed) for config in configs for scenario in scenarios
+            for seed in seeds]
+    results = list(map_ordered(partial(_bench_run, speed_factor, physics, overlap), jobs,
+                               workers, ray_address, "bench sim", "run"))
+    runs = [run for run, _ in results]
     summary = []
     for config in configs:
         for scenario in scenarios:
@@ -81,15 +67,46 @@ def bench_sim(configs: list[str], scenarios: list[int], seeds: list[int], speed_
                 "grasp_success_rate": round(picked / attempts, 4) if attempts else None,
                 "placed_rate": round(placed / total, 4) if total else None,  # really in the bin
                 "all_done": all(r["end_state"] == "done" for r in rs),
-                "wall_s_max": max(r["wall_s"] for r in rs),
             })
     return {"speed_factor": None if math.isinf(speed_factor) else speed_factor,
-            "physics": physics, "summary": summary, "runs": runs}
+            "physics": physics, "summary": summary, "runs": runs,
+            "timing": [timing for _, timing in results]}
+
+
+def _bench_run(speed_factor: float, physics: str | None, overlap: bool,
+               job: tuple[str, int, int]) -> tuple[dict, dict]:
+    """One simulated cell of `bench_sim`: its row and its wall-clock timing."""
+    config, scenario, seed = job
+    logging.getLogger("cell").setLevel(logging.ERROR)
+    cfg = with_cell(load_system(config), overlap_capture=overlap)
+    devices = build_devices(cfg, sim=True, scenario=scenario, seed=seed,
+                            speed_factor=speed_factor, physics=physics)
+    opts = RunOptions(True, scenario, seed, cfg.system.cell.max_cycles, speed_factor)
+    with tempfile.TemporaryDirectory() as out:
+        r = run_cell(cfg, devices, opts, Path(out))
+        cycles = [json.loads(line) for line in
+                  (Path(out) / "cycles.jsonl").read_text().splitlines() if line]
+    run = ({k: r[k] for k in ("scenario", "seed", "objects_total", "objects_picked",
+                              "attempts", "end_state", "sim_s")}
+           | {"config": config, "physics": physics or cfg.system.sim.physics,
+              "objects_placed": devices.sim.objects_placed,
+              # why attempts failed (the gripper twin's or physics' reason)
+              "failures": [f"{c['outcome']}: {c.get('reason', '')}" for c in cycles
+                           if c.get("outcome") in ("missed", "slipped")]})
+    timing = {"config": config, "scenario": scenario, "seed": seed, "wall_s": r["wall_s"],
+              "perception_ms_mean": round(sum(r["perception_ms"]) / max(1, len(r["perception_ms"])), 1),
+              "planning_ms_mean": round(sum(r["planning_ms"]) / max(1, len(r["planning_ms"])), 1)}
+    if devices.sim.physics is not None:
+        counters = devices.sim.physics.counters()
+        run["physics_counters"] = {k: v for k, v in counters.items() if "wall" not in k}
+        timing["physics_wall"] = {k: v for k, v in counters.items() if "wall" in k}
+    return run, timing
 
 
 def main_bench(args) -> int:
     result = bench_sim(args.config, parse_range(args.scenarios), parse_range(args.seeds), args.speed,
-                       physics=getattr(args, "physics", None), overlap=not args.no_overlap)
+                       physics=getattr(args, "physics", None), overlap=not args.no_overlap,
+                       workers=args.workers, ray_address=args.ray)
     text = json.dumps(result, indent=None if args.compact else 2)
     print(text)
     return 0

@@ -7,10 +7,11 @@ import argparse
 import json
 import logging
 import sys
-import time
 from pathlib import Path
 
+from cell import progress
 from cell.config import METHODS
+from cell.fanout import FanoutError, add_args as _fanout_args
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG, EXIT_REFUSED = 0, 1, 2, 3
 
@@ -94,6 +95,7 @@ def cmd_run(args) -> int:
     except ControlError as exc:
         print(f"cell: {exc}; nothing started", file=sys.stderr)
         return EXIT_CONFIG
+    viz = _viz_target(args)
     if args.no_overlap:
         from cell.config import with_cell
 
@@ -129,9 +131,12 @@ def cmd_run(args) -> int:
         devices.camera = RecordingCamera(devices.camera, args.record,
                                          depth_unit_m=depth_unit_for(cfg.camera.depth_range_m[1]),
                                          camera_model=cfg.camera.model)
+    from cell.viz import observe
+
     try:
-        report = run_cell(cfg, devices, opts, out, echo=lambda line: print(line, flush=True),
-                          control=endpoint, wait=args.wait, handle_signals=True)
+        with observe(viz, out.name) as hooks:
+            report = run_cell(cfg, devices, opts, out, echo=lambda line: print(line, flush=True),
+                              control=endpoint, wait=args.wait, handle_signals=True, **hooks)
     except ControlError as exc:
         print(f"cell: {exc}; nothing started (another `cell run` there? pick another port "
               f"with --control HOST:PORT)", file=sys.stderr)
@@ -277,7 +282,8 @@ def cmd_detect(args) -> int:
         print(f"cell detect: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     try:
-        failed = run_detect(cfg, args, params, echo=lambda line: print(line, flush=True))
+        failed = run_detect(cfg, args, params, echo=lambda line: print(line, flush=True),
+                            viz=_viz_target(args))
     except (DeviceError, UnknownDriver, PerceptionError, ValueError) as exc:
         print(f"cell detect: {exc}", file=sys.stderr)
         return EXIT_FAILED
@@ -353,44 +359,45 @@ def _system_for(camera: str) -> Path | None:
 
 
 def _kind(text: str):
-    return text if text == "boxes" else int(text)
+    return text if text in ("boxes", "open") else int(text)
 
 
 def cmd_dataset_generate(args) -> int:
+    from functools import partial
+
     from cell.config import ConfigError
+    from cell.fanout import map_ordered
     from cell.wiring import capture_rig_of_system
     from simulators.dataset import generate_dataset
 
     system = _system_for(args.camera)
     if system is None:
         return EXIT_CONFIG
-    t0 = time.perf_counter()
-
-    def progress(i: int, path: Path) -> None:
-        print(f"\rdataset: scene {i + 1}/{args.scenes} ({time.perf_counter() - t0:.0f} s)",
-              end="", file=sys.stderr, flush=True)
-
+    scenes = partial(map_ordered, workers=args.workers, ray_address=args.ray, desc="dataset",
+                     unit="scene")
     try:
         out = generate_dataset(capture_rig_of_system(system), str(system), _kind(args.kind),
                                args.scenes, args.seed, args.out, camera_pose_jitter=args.jitter,
-                               on_scene=progress, realism=args.realism)
+                               realism=args.realism, map_scenes=scenes)
     except (ConfigError, ValueError, FileExistsError) as exc:
-        print(f"\ncell: {exc}", file=sys.stderr)
+        print(f"cell: {exc}", file=sys.stderr)
         return EXIT_CONFIG
-    print(f"\ndataset: {args.scenes} scenes of {args.kind} from {system} written to {out}")
+    print(f"dataset: {args.scenes} scenes of {args.kind} from {system} written to {out}")
     return EXIT_OK
 
 
 def cmd_train(args) -> int:
     from perception.nn.train import train
 
-    report = train(args.config, args.resume)
+    report = train(args.config, args.resume,
+                   progress_bar=progress.bar if progress.enabled() else None)
     print(json.dumps(report, indent=2, default=str))
     return EXIT_OK
 
 
 def cmd_eval_segmentation(args) -> int:
     from cell.evaluate import TEST_SEED, eval_segmentation
+    from perception.errors import InvalidCheckpoint
 
     system = _system_for(args.camera)
     if system is None:
@@ -401,8 +408,8 @@ def cmd_eval_segmentation(args) -> int:
     try:
         result = eval_segmentation(system, args.method, _kind(args.scenario), args.scenes,
                                    TEST_SEED if args.seed is None else args.seed, args.checkpoint,
-                                   overrides, args.realism)
-    except ValueError as exc:
+                                   overrides, args.realism, args.workers, args.ray)
+    except (ValueError, InvalidCheckpoint) as exc:  # a checkpoint that does not fit the method
         print(f"cell: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     print(json.dumps(result) if args.json else "\n".join(f"{k}: {v}" for k, v in result.items()))
@@ -415,7 +422,8 @@ def cmd_eval_grasping(args) -> int:
     from cell.eval_grasping import eval_grasping
 
     result = eval_grasping(args.config, args.scenario, args.episodes, args.seed, args.physics,
-                           args.method, overlap=not args.no_overlap)
+                           args.method, overlap=not args.no_overlap, viz=_viz_target(args),
+                           workers=args.workers, ray_address=args.ray)
     print(json.dumps(result) if args.json else json.dumps(result, indent=1))
     return EXIT_OK
 
@@ -427,13 +435,15 @@ def cmd_eval_table2(args) -> int:
         if _load_to_start(config) is None:
             return EXIT_CONFIG
     result = eval_table2(args.episodes, args.seed, args.physics, args.method,
-                         full=not args.paper_only)
+                         full=not args.paper_only, viz=_viz_target(args),
+                         workers=args.workers, ray_address=args.ray)
     print(json.dumps(result) if args.json else table2_text(result))
     return EXIT_OK
 
 
 def cmd_eval_table(args) -> int:
     from cell.evaluate import TEST_SEED, eval_table
+    from perception.errors import InvalidCheckpoint
 
     for camera in args.camera:
         if _system_for(camera) is None:
@@ -447,8 +457,8 @@ def cmd_eval_table(args) -> int:
     try:
         rows = eval_table(args.camera, scenarios, args.method, args.scenes,
                           TEST_SEED if args.seed is None else args.seed, args.checkpoint, overrides,
-                          args.realism)
-    except ValueError as exc:
+                          args.realism, args.workers, args.ray)
+    except (ValueError, InvalidCheckpoint) as exc:  # a checkpoint that does not fit the method
         print(f"cell: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     print(json.dumps(rows, indent=None if args.json else 1))
@@ -503,6 +513,27 @@ def _set_arg(p: argparse.ArgumentParser) -> None:
                         "e.g. contact_colour_tol=0")
 
 
+def _viz_args(p: argparse.ArgumentParser) -> None:
+    """--viz / --viz-connect / --viz-save: a Rerun recording (cell/viz.py, the viz extra)."""
+    p.add_argument("--viz", action="store_true", help="log to a Rerun viewer spawned here")
+    p.add_argument("--viz-connect", metavar="URL", help="log to a running Rerun viewer, e.g. "
+                   "rerun+http://127.0.0.1:9876/proxy")
+    p.add_argument("--viz-save", metavar="FILE.rrd", help="write a Rerun recording (evaluations: "
+                   "one file per episode, FILE-<episode>.rrd)")
+
+
+def _viz_target(args):
+    """The recording target the --viz flags name (None: none given). Without rerun-sdk it
+    says so and exits 2, like a bad argument, before anything starts."""
+    from cell.viz import VizTarget, VizUnavailable
+
+    try:
+        return VizTarget.from_args(args)
+    except VizUnavailable as exc:
+        print(f"cell: {exc}", file=sys.stderr)
+        raise SystemExit(EXIT_CONFIG) from None
+
+
 def _realism_arg(p: argparse.ArgumentParser) -> None:
     """--realism on|off|LIST: the twins' realism knob (simulators/realism.py)."""
 
@@ -516,7 +547,8 @@ def _realism_arg(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--realism", type=realism, default="off", metavar="on|off|LIST",
                    help="harder twin scenes and frames (README: Realistic twins): on, off, or "
-                        "a comma list of print, one_colour, table, background, sensor")
+                        "a comma list of print, one_colour, table, background, sensor, library "
+                        "(library: objects of the held-out split; dataset generate: the train split)")
 
 
 def _detector_args(p: argparse.ArgumentParser) -> None:
@@ -553,6 +585,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "serving between runs until Ctrl-C / SIGTERM")
     r.add_argument("--control", metavar="HOST:PORT", help="serve the operator screen and API "
                    "here (default: the system file's control: section; port 0: any free port)")
+    _viz_args(r)
     r.set_defaults(func=cmd_run)
 
     for name, text in (("status", "print a running cell's state (cell run serves it)"),
@@ -607,6 +640,7 @@ def build_parser() -> argparse.ArgumentParser:
     _set_arg(dt)
     dt.add_argument("--out", required=True, help="output folder")
     dt.add_argument("--json", action="store_true", help="print each frame's JSON row")
+    _viz_args(dt)
     dt.set_defaults(func=cmd_detect)
 
     b = sub.add_parser("bench", help="benchmarks that print JSON")
@@ -620,6 +654,7 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--physics", choices=("geometric", "mujoco"),
                     help="grasp outcomes: geometric rules or MuJoCo (default: each file's sim.physics)")
     bs.add_argument("--compact", action="store_true", help="one-line JSON")
+    _fanout_args(bs)
     bs.set_defaults(func=cmd_bench)
     bp = bsub.add_parser("perception", help="per-stage perception timings (p50/p95 ms)")
     _detector_args(bp)
@@ -676,8 +711,10 @@ def build_parser() -> argparse.ArgumentParser:
     dg.add_argument("--scenes", type=int, required=True)
     dg.add_argument("--seed", type=int, required=True, help="scene i uses world seed SEED + i")
     dg.add_argument("--out", required=True)
-    dg.add_argument("--kind", default="boxes", help="boxes (training blocks) or a scenario 1-6")
+    dg.add_argument("--kind", default="boxes", help="boxes (training blocks), a scenario 1-6, or "
+                    "open (each scene's scenario drawn from its seed; needs --realism on)")
     dg.add_argument("--jitter", action="store_true", help="jitter the camera pose per scene")
+    _fanout_args(dg)
     _realism_arg(dg)
     dg.set_defaults(func=cmd_dataset_generate)
 
@@ -694,6 +731,7 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--scenes", type=int, default=50)
     es.add_argument("--seed", type=int, help="first world seed (default 200000: never trained on)")
     es.add_argument("--json", action="store_true", help="one JSON object")
+    _fanout_args(es)
     _set_arg(es)
     _realism_arg(es)
     es.set_defaults(func=cmd_eval_segmentation)
@@ -705,6 +743,7 @@ def build_parser() -> argparse.ArgumentParser:
     et.add_argument("--seed", type=int, help="first world seed (default 200000)")
     et.add_argument("--checkpoint", help="network weights (default: the systems')")
     et.add_argument("--json", action="store_true", help="one-line JSON")
+    _fanout_args(et)
     _set_arg(et)
     _realism_arg(et)
     et.set_defaults(func=cmd_eval_table)
@@ -719,6 +758,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="grasp outcomes from (default: the system's sim.physics)")
     eg.add_argument("--method", choices=METHODS, help="detector (default: the system's)")
     eg.add_argument("--json", action="store_true", help="one-line JSON")
+    _fanout_args(eg)
+    _viz_args(eg)
     eg.set_defaults(func=cmd_eval_grasping)
     e2 = esub.add_parser("table2", help="the paper's Table 2 (System I scenarios 1-2, System II "
                          "3-5) and the 2 x 6 grid, methods side by side")
@@ -729,6 +770,8 @@ def build_parser() -> argparse.ArgumentParser:
                     default=["baseline", "pointgroup", "pbnet", "cdrgp"])
     e2.add_argument("--paper-only", action="store_true", help="only the paper's five cells")
     e2.add_argument("--json", action="store_true", help="JSON instead of the table")
+    _fanout_args(e2)
+    _viz_args(e2)
     e2.set_defaults(func=cmd_eval_table2)
 
     from cell.calibrate import add_calibrate_parser
@@ -744,8 +787,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    progress.configure(json_output=getattr(args, "json", False))
     try:
         return args.func(args)
+    except FanoutError as exc:
+        print(f"cell: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     except Exception as exc:  # last resort: an operator gets one clear line, the log the trace
         logging.getLogger("cell").exception("internal error")
         print(f"cell: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)

@@ -169,6 +169,10 @@ class CellController:
         self.instances: list[Instance] = []
         self.grasp: GraspCandidate | None = None
         self.approach_plan: list[JointTrajectory] = []
+        # This cycle's grasp plans (every candidate and why it was refused) and the moves
+        # the arm completed: kept for an on_cycle observer (cell.viz), not read here.
+        self.plans: list[GraspPlan] = []
+        self.executed: list[JointTrajectory] = []
         self.held_radius_m = 0.0  # how far the chosen object reaches from the TCP
         # the overlapped capture of the next frame (cell.prefetch), and its result
         self.view = ViewVolume(self.T_base_cam, self.pick_area.min_m, self.pick_area.max_m)
@@ -478,6 +482,7 @@ class CellController:
         with self._cv:  # an e-stop before this cycle began does not end it
             self._overtaken = None
             self.rec = CycleRecord(self.cycle, time.perf_counter(), self._sim_time())
+        self.plans, self.executed = [], []
 
     def _finish_cycle(self) -> None:
         rec = self.rec
@@ -520,6 +525,7 @@ class CellController:
             result = self.dev.arm.execute(seg, timeout_s=timeout)
             if not result.completed:
                 raise DeviceError(f"move '{seg.label}' was interrupted")
+            self.executed.append(seg)
 
     # ------------------------------------------------------------ spots
     def _spot_of(self, center: np.ndarray) -> Spot | None:
@@ -681,6 +687,7 @@ class CellController:
         ms = (time.perf_counter() - t0) * 1e3
         self.rec.grasp_ms = round(self.rec.grasp_ms + ms, 2)
         self.rec.planning_ms += ms
+        self.plans.append(plan)
         return plan
 
     def _select(self) -> str:
@@ -813,8 +820,9 @@ class CellController:
         object needs, and where to come down to before letting go (None: let go there;
         cell.place); place.xyz at place.yaw_rad where the arm cannot reach those."""
         place, q = self.cfg.system.place, self.dev.arm.get_joint_positions()
-        inst = next((i for i in self.instances if i.instance_id == self.grasp.instance_id), None)
-        held = self.cloud.p_base[inst.point_idx] if inst is not None else np.zeros((0, 3))
+        ids = {self.grasp.instance_id, self.grasp.checks.get("pair_with")}  # a pair: both
+        seen = [i.point_idx for i in self.instances if i.instance_id in ids]
+        held = self.cloud.p_base[np.concatenate(seen)] if seen else np.zeros((0, 3))
         T_place, z = place_pose(held, self.grasp.T_base_tcp, place.xyz, place.yaw_rad,
                                 place.bin_min, place.bin_max, place.rim_z_m)
         T_release = None

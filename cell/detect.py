@@ -30,6 +30,7 @@ from PIL import Image, ImageDraw
 from cell.config import SystemConfig
 from cell.controller import pregrasp_pose
 from cell.report import PALETTE, jaw_marks, top_view_png
+from cell.viz import VizTarget, recording
 from cell.wiring import (T_base_cam_of, build_detector, gripper_geometry_of, pick_area_of,
                          workspace_of)
 from hal import registry
@@ -43,7 +44,7 @@ from perception.deproject import frame_to_cloud
 from perception.errors import PerceptionError
 from perception.grasp_planner import GraspPlan, observed_scene, plan_grasps
 from perception.scoring import grasp_order
-from perception.types import GraspCandidate, Instance, PerceptionParams
+from perception.types import GraspCandidate, Instance, PerceptionParams, PointCloud
 
 
 def parse_index(text: str | None) -> tuple[int, int | None]:
@@ -62,6 +63,19 @@ def parse_index(text: str | None) -> tuple[int, int | None]:
     return lo, hi
 
 
+@dataclasses.dataclass
+class Detection:
+    """One frame's result: its JSON row, the base-frame cloud, the instances (ids from 1),
+    the grasp plan (None: nothing scored above C_θ) and choice, H×W uint16 labels."""
+
+    row: dict
+    cloud: PointCloud
+    instances: list[Instance]
+    plan: GraspPlan | None
+    grasp: GraspCandidate | None
+    labels: np.ndarray
+
+
 class FrameDetector:
     """Perception → grasp planning → reachability for one system, frame by frame."""
 
@@ -77,9 +91,7 @@ class FrameDetector:
         self.model = RobotModel(robot_spec_from_dict(cfg.robot.model_dump()))
         self.safety = SafetyLimits(self.model, workspace_of(cfg))
 
-    def detect_frame(self, frame: Frame) -> tuple[dict, np.ndarray, list[Instance],
-                                                  GraspCandidate | None, np.ndarray]:
-        """(JSON row, base-frame cloud, instances, chosen grasp, H×W uint16 labels)."""
+    def detect_frame(self, frame: Frame) -> Detection:
         k = frame.intrinsics
         t0 = time.perf_counter()
         cloud = frame_to_cloud(frame.depth_m, frame.K, self.T_base_cam, frame.color,
@@ -110,7 +122,7 @@ class FrameDetector:
             row["no_grasp"] = why_not
         if plan is not None:
             row["rejected"] = plan.rejected()
-        return row, cloud.p_base, instances, grasp, labels
+        return Detection(row, cloud, instances, plan, grasp, labels)
 
     def _choose(self, cloud, found: list[Instance], instances: list[Instance]
                 ) -> tuple[GraspCandidate | None, str, GraspPlan | None]:
@@ -201,11 +213,14 @@ def overlay_png(path: Path, frame: Frame, labels: np.ndarray, instances: list[In
 
 def detect_recording(cfg: SystemConfig, frames_path: Path, out: Path, params: PerceptionParams,
                      index: tuple[int, int | None] = (0, None), method: str | None = None,
-                     checkpoint: str | None = None) -> Iterator[dict]:
+                     checkpoint: str | None = None,
+                     on_frame: Callable[[int, Frame, FrameDetector, Detection], None] | None = None,
+                     ) -> Iterator[dict]:
     """Run `FrameDetector` on frames index[0]..index[1] of the recording (all when
     index[1] is None), writing the files above; yields each frame's JSON row. A frame that
     perception refuses (no table found, a bad depth image) gets a row with `error` and
-    the next frame goes on. Raises ValueError when the range lies past the recording's end."""
+    the next frame goes on. Raises ValueError when the range lies past the recording's end.
+    `on_frame` sees each frame perception accepted (cell.viz)."""
     first, last = index
     fd = FrameDetector(cfg, params, method, checkpoint)
     out.mkdir(parents=True, exist_ok=True)
@@ -222,17 +237,20 @@ def detect_recording(cfg: SystemConfig, frames_path: Path, out: Path, params: Pe
                 row = {"frame": i}
                 stem = out / f"frame_{i:06d}"
                 try:
-                    found, p_base, instances, grasp, labels = fd.detect_frame(frame)
+                    d = fd.detect_frame(frame)
                 except PerceptionError as exc:
                     row["error"] = f"{type(exc).__name__}: {exc}"
                 else:
-                    row.update(found)
-                    Image.fromarray(labels).save(f"{stem}_instances.png")
-                    overlay_png(Path(f"{stem}_overlay.png"), frame, labels, instances, grasp,
+                    row.update(d.row)
+                    Image.fromarray(d.labels).save(f"{stem}_instances.png")
+                    overlay_png(Path(f"{stem}_overlay.png"), frame, d.labels, d.instances, d.grasp,
                                 fd.T_base_cam)
-                    top_view_png(Path(f"{stem}_top.png"), p_base, instances,
-                                 None if grasp is None else grasp.instance_id, grasp,
-                                 fd.area.min_m, fd.area.max_m, f"frame {i}: {len(instances)} instance(s)")
+                    top_view_png(Path(f"{stem}_top.png"), d.cloud.p_base, d.instances,
+                                 None if d.grasp is None else d.grasp.instance_id, d.grasp,
+                                 fd.area.min_m, fd.area.max_m,
+                                 f"frame {i}: {len(d.instances)} instance(s)")
+                    if on_frame is not None:
+                        on_frame(i, frame, fd, d)
                 jsonl.write(json.dumps(row) + "\n")
                 jsonl.flush()
                 yield row
@@ -255,11 +273,14 @@ def summary_line(row: dict) -> str:
 
 
 def run_detect(cfg: SystemConfig, args, params: PerceptionParams,
-               echo: Callable[[str], None]) -> int:
-    """Frames → files and lines; the number of frames perception refused."""
+               echo: Callable[[str], None], viz: VizTarget | None = None) -> int:
+    """Frames → files and lines (and a Rerun recording to `viz`); the number of frames
+    perception refused."""
     failed = 0
-    for row in detect_recording(cfg, Path(args.frames), Path(args.out), params,
-                                parse_index(args.index), args.method, args.checkpoint):
-        failed += "error" in row
-        echo(json.dumps(row) if args.json else summary_line(row))
+    with recording(viz, f"detect {Path(args.frames).name}", timeline="frame") as rec:
+        for row in detect_recording(cfg, Path(args.frames), Path(args.out), params,
+                                    parse_index(args.index), args.method, args.checkpoint,
+                                    on_frame=None if rec is None else rec.on_frame):
+            failed += "error" in row
+            echo(json.dumps(row) if args.json else summary_line(row))
     return failed

@@ -7,6 +7,7 @@ Test scenes use world seeds from 200000 up by default, so they never meet the tr
 from __future__ import annotations
 
 import time
+from functools import lru_cache, partial
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,8 @@ import numpy as np
 from pydantic import ValidationError
 
 from cell.config import PerceptionCfg, SystemConfig, load_system
+from cell import progress
+from cell.fanout import map_ordered
 from cell.wiring import T_base_cam_of, build_detector, capture_rig_of_system, pick_area_of
 from perception.deproject import frame_to_cloud
 from perception.evaluation import evaluate, recognition_rate
@@ -39,24 +42,18 @@ def system_of_camera(camera: str) -> Path:
                      f"{', '.join(found) or 'none'}); pass a system yaml instead")
 
 
-def _scenes(cfg_path: Path, scenario, n_scenes: int, seed: int, realism: Realism):
-    from simulators.dataset import render_scene, world_of
-
-    rig = capture_rig_of_system(cfg_path)
-    for i in range(n_scenes):
-        yield render_scene(world_of(scenario, seed + i, realism), rig, seed + i)
-
-
 def eval_segmentation(cfg_path: Path, method: str | None, scenario, n_scenes: int,
                       seed: int = TEST_SEED, checkpoint: str | None = None,
                       overrides: dict[str, str] | None = None,
-                      realism: Realism = Realism.OFF) -> dict:
+                      realism: Realism = Realism.OFF, workers: int = 1,
+                      ray_address: str | None = None) -> dict:
     """Class-agnostic AP / AP50 / AP25 (ScanNet protocol) and recognition rate of one
     detector (default: the system's) on `n_scenes` fresh scenes of `scenario`, made
-    harder by `realism`."""
+    harder by `realism`; its wall-clock `ms_per_scene` apart under `timing`."""
     method = method or load_system(cfg_path).system.perception.method
-    return eval_table([str(cfg_path)], [scenario], [method], n_scenes, seed, checkpoint,
-                      overrides, realism)[0]
+    table = eval_table([str(cfg_path)], [scenario], [method], n_scenes, seed, checkpoint,
+                       overrides, realism, workers, ray_address)
+    return table["rows"][0] | {"timing": {"ms_per_scene": table["timing"][0]["ms_per_scene"]}}
 
 
 def perception_params(cfg: SystemConfig,
@@ -126,11 +123,13 @@ def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: in
     area = pick_area_of(cfg)
     T_base_cam = T_base_cam_of(cfg)
     stages: dict[str, list[float]] = {}
-    for i in range(n_frames):
-        world = make_world(1 + i % 6, seed + i)
-        with SimCamera(camera_spec_of(cfg), T_base_cam, {}, SimContext(world, seed=seed + i)) as cam:
-            frame = cam.capture()
-        _timed_detect(detector, frame, T_base_cam, area, stages)
+    with progress.bar(n_frames, "bench perception", "frame") as bar:
+        for i in range(n_frames):
+            world = make_world(1 + i % 6, seed + i)
+            with SimCamera(camera_spec_of(cfg), T_base_cam, {}, SimContext(world, seed=seed + i)) as cam:
+                frame = cam.capture()
+            _timed_detect(detector, frame, T_base_cam, area, stages)
+            bar.update()
     out = {
         "method": method or cfg.system.perception.method, "camera": cfg.camera.model,
         "frames": n_frames, "voxels_p50": int(np.median(stages["voxels"])),
@@ -144,8 +143,10 @@ def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: in
         rec: dict[str, list[float]] = {}
         frames = read_recording(recording, rec_T)
         try:
-            for i, frame in zip(range(n_frames), frames):
-                _timed_detect(detector, frame, rec_T, rec_area, rec)
+            with progress.bar(n_frames, "bench perception: recording", "frame") as bar:
+                for i, frame in zip(range(n_frames), frames):
+                    _timed_detect(detector, frame, rec_T, rec_area, rec)
+                    bar.update()
         finally:
             frames.close()
         if not rec:
@@ -159,40 +160,35 @@ def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: in
 def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes: int,
                seed: int = TEST_SEED, checkpoint: str | None = None,
                overrides: dict[str, str] | None = None,
-               realism: Realism = Realism.OFF) -> list[dict]:
-    """Every method on the same rendered scenes: methods × cameras × scenarios, one row
-    each (fields as `eval_segmentation`, plus `set`: the perception `overrides`, and
-    `realism`, when given). Each scene is rendered once for all methods."""
-    from perception.nn import PolicyNet
-    from perception.policy import PolicyDetector
-    from perception.baseline import BaselineDetector
-    from cell.wiring import checkpoint_path
-
-    rows = []
-    for camera in cameras:
-        cfg_path = system_of_camera(camera)
-        cfg = load_system(cfg_path)
-        params = perception_params(cfg, overrides)
-        net = None
-        if any(m != "baseline" for m in methods):
-            net = PolicyNet.load(checkpoint_path(cfg, checkpoint))
-        detectors = {m: BaselineDetector(params) if m == "baseline" else PolicyDetector(net, params, m)
-                     for m in methods}
-        area = pick_area_of(cfg)
+               realism: Realism = Realism.OFF, workers: int = 1,
+               ray_address: str | None = None) -> dict:
+    """Every method on the same rendered scenes: `rows`, one per method × camera ×
+    scenario (fields as `eval_segmentation`, plus `set`: the perception `overrides`, and
+    `realism`, when given), and `timing`, the rows' wall-clock `ms_per_scene` in the same
+    order. Each scene is rendered once for all methods, one task per scene (cell.fanout:
+    `workers` processes or Ray at `ray_address`)."""
+    overrides = overrides or {}
+    systems = [system_of_camera(camera) for camera in cameras]
+    # Checked here, before any task starts: a bad override is a ValueError of this call.
+    params_of = {cfg_path: perception_params(load_system(cfg_path), overrides) for cfg_path in systems}
+    jobs = [(str(cfg_path), scenario, seed + i) for cfg_path in systems for scenario in scenarios
+            for i in range(n_scenes)]
+    task = partial(_scene_detections, tuple(methods), checkpoint,
+                   tuple(sorted(overrides.items())), realism)
+    scenes = iter(map_ordered(task, jobs, workers, ray_address, "eval", "scene"))
+    rows, timing = [], []
+    for cfg_path in systems:
+        cfg, params = load_system(cfg_path), params_of[cfg_path]
         for scenario in scenarios:
             results = {m: [] for m in methods}
             times = {m: [] for m in methods}
             n_objects = 0
-            for scene in _scenes(cfg_path, scenario, n_scenes, seed, realism):
-                cloud = PointCloud(scene["xyz"].astype(np.float64), scene["rgb"])
-                gt = scene["instance"].astype(np.int64)
-                _, counts = np.unique(gt[gt >= 0], return_counts=True)
-                n_objects += int(np.count_nonzero(counts >= params.n_theta))
-                for m, det in detectors.items():
-                    t0 = time.perf_counter()
-                    instances = det.detect(cloud, area.min_m, area.max_m)
-                    times[m].append((time.perf_counter() - t0) * 1e3)
-                    results[m].append((gt, [i.point_idx for i in instances], [i.score for i in instances]))
+            for _ in range(n_scenes):
+                n, gt, found = next(scenes)
+                n_objects += n
+                for m, (idx, scores, ms) in found.items():
+                    results[m].append((gt, idx, scores))
+                    times[m].append(ms)
             for m in methods:
                 ap = evaluate(results[m], min_points=params.n_theta)
                 rows.append({
@@ -201,8 +197,51 @@ def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes
                     "AP": round(100 * ap["AP"], 2), "AP50": round(100 * ap["AP50"], 2),
                     "AP25": round(100 * ap["AP25"], 2),
                     "recognition_rate": round(100 * recognition_rate(results[m], params.c_theta, min_points=params.n_theta), 2),
-                    "ms_per_scene": round(float(np.mean(times[m])), 1),
                     **({"set": dict(overrides)} if overrides else {}),
                     **({"realism": str(realism)} if realism != Realism.OFF else {}),
                 })
-    return rows
+                timing.append({"method": m, "camera": cfg.camera.model, "scenario": scenario,
+                               "ms_per_scene": round(float(np.mean(times[m])), 1)})
+    return {"rows": rows, "timing": timing}
+
+
+@lru_cache(maxsize=None)
+def _detectors(cfg_path: str, methods: tuple[str, ...], checkpoint: str | None,
+               overrides: tuple[tuple[str, str], ...]) -> tuple:
+    """The capture rig, pick area, N_θ and detectors of one system, made once per process."""
+    from perception.baseline import BaselineDetector
+    from perception.nn import PolicyNet
+    from perception.policy import PolicyDetector
+    from cell.wiring import checkpoint_path
+
+    cfg = load_system(cfg_path)
+    params = perception_params(cfg, dict(overrides))
+    net = None
+    if any(m != "baseline" for m in methods):
+        net = PolicyNet.load(checkpoint_path(cfg, checkpoint))
+    detectors = {m: BaselineDetector(params) if m == "baseline" else PolicyDetector(net, params, m)
+                 for m in methods}
+    return capture_rig_of_system(cfg_path), pick_area_of(cfg), params.n_theta, detectors
+
+
+def _scene_detections(methods: tuple[str, ...], checkpoint: str | None,
+                      overrides: tuple[tuple[str, str], ...], realism: Realism,
+                      job: tuple[str, object, int]) -> tuple[int, np.ndarray, dict]:
+    """One scene of `eval_table` (a task): the objects of at least N_θ points, the
+    ground-truth instances, and per method (point indices, scores, detect ms) of what it
+    found."""
+    from simulators.dataset import render_scene, world_of
+
+    cfg_path, scenario, scene_seed = job
+    rig, area, n_theta, detectors = _detectors(cfg_path, methods, checkpoint, overrides)
+    scene = render_scene(world_of(scenario, scene_seed, realism), rig, scene_seed)
+    cloud = PointCloud(scene["xyz"].astype(np.float64), scene["rgb"])
+    gt = scene["instance"].astype(np.int64)
+    _, counts = np.unique(gt[gt >= 0], return_counts=True)
+    found = {}
+    for m, det in detectors.items():
+        t0 = time.perf_counter()
+        instances = det.detect(cloud, area.min_m, area.max_m)
+        found[m] = ([i.point_idx for i in instances], [i.score for i in instances],
+                    (time.perf_counter() - t0) * 1e3)
+    return int(np.count_nonzero(counts >= n_theta)), gt, found

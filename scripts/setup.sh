@@ -25,7 +25,7 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ scripts/setup.sh -n
   .venv/bin/python -m pip install -q --upgrade pip
   # Pinned CPU build first: an open range would pull a multi-GB CUDA build.
   .venv/bin/python -m pip install -q torch==2.13.0
-  .venv/bin/python -m pip install -q -e '.[dev,spconv]'
+  .venv/bin/python -m pip install -q -e '.[dev,spconv,ray,viz]'
   touch "$stamp"
 fi
 echo "setup: ok ($(.venv/bin/python --version))"

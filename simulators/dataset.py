@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Callable, Iterable, Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -21,7 +22,8 @@ from scipy.spatial.transform import Rotation
 from hal.specs import CameraSpec
 from perception.baseline import group_means, crop_to_box, voxel_downsample
 from perception.dataset import (BACKGROUND_CLASS, BACKGROUND_INSTANCE, BOXES_KIND, CLASSES, FORMAT,
-                                UNSEEN_LABEL, save_meta, save_scene, scene_path)
+                                OPEN_KIND, UNSEEN_LABEL, open_scenario, save_meta, save_scene,
+                                scene_path)
 from perception.deproject import camera_to_base, depth_to_points_cam
 from simulators.camera_twin import BACKGROUND_LABEL, SimCamera
 from simulators.context import SimContext
@@ -35,7 +37,7 @@ JITTER_ROTATION_RAD = math.radians(2.0)
 JITTER_TRANSLATION_M = 0.02
 _JITTER_STREAM = 1000  # random stream of the jitter, apart from the worlds' (0..6)
 
-DatasetKind = Literal["boxes"] | int
+DatasetKind = Literal["boxes", "open"] | int
 
 
 @dataclass(frozen=True)
@@ -51,19 +53,30 @@ class CaptureRig:
 
 
 def kind_name(kind: DatasetKind) -> str:
-    """meta.json's name of a set kind: "boxes" (training) or "scenario<N>" for N in 1–6."""
-    if kind == BOXES_KIND:
-        return BOXES_KIND
+    """meta.json's name of a set kind: "boxes" (training), "open" (the scenarios mixed) or
+    "scenario<N>" for N in 1–6."""
+    if kind in (BOXES_KIND, OPEN_KIND):
+        return kind
     if isinstance(kind, int) and not isinstance(kind, bool) and kind in SCENARIOS:
         return f"scenario{kind}"
-    raise ValueError(f"dataset kind must be {BOXES_KIND!r} or a scenario in {sorted(SCENARIOS)}, "
-                     f"got {kind!r}")
+    raise ValueError(f"dataset kind must be {BOXES_KIND!r}, {OPEN_KIND!r} or a scenario in "
+                     f"{sorted(SCENARIOS)}, got {kind!r}")
 
 
-def world_of(kind: DatasetKind, seed: int, realism: Realism = Realism.OFF) -> World:
-    if kind_name(kind) == BOXES_KIND:
+def world_of(kind: DatasetKind, seed: int, realism: Realism = Realism.OFF,
+             split: str = "eval") -> World:
+    """The world of a set kind; `split`: the object library's (realism `library`). An
+    "open" world is that of scenario open_scenario(seed), realism on: the kind stands for
+    the randomized scenes, and meta.json has no key for the realism."""
+    name = kind_name(kind)
+    if name == BOXES_KIND:
         return make_boxes_world(seed, realism)
-    return make_world(kind, seed, realism)
+    if name == OPEN_KIND:
+        if realism != Realism.ON:
+            raise ValueError(f"kind {OPEN_KIND!r} is the randomized scenes with every realism "
+                             f"effect on; got realism {realism} (pass --realism on)")
+        return make_world(open_scenario(seed), seed, realism, split)
+    return make_world(kind, seed, realism, split)
 
 
 def jittered_pose(T_base_cam: np.ndarray, seed: int) -> np.ndarray:
@@ -133,16 +146,28 @@ def render_scene(world: World, rig: CaptureRig, seed: int,
     }
 
 
+def set_scene(rig: CaptureRig, kind: DatasetKind, camera_pose_jitter: bool, realism: Realism,
+              world_seed: int) -> dict[str, np.ndarray]:
+    """The scene of world seed `world_seed` in a generated set (a task of generate_dataset:
+    module-level, so that worker processes can run it)."""
+    world = world_of(kind, world_seed, realism, split="train")
+    pose = jittered_pose(rig.T_base_cam, world_seed) if camera_pose_jitter else None
+    return render_scene(world, rig, world_seed, pose)
+
+
 def generate_dataset(rig: CaptureRig, system: str, kind: DatasetKind, n_scenes: int, seed: int,
                      out_dir: str | Path, camera_pose_jitter: bool = False,
-                     on_scene: Callable[[int, Path], None] | None = None,
-                     realism: Realism = Realism.OFF) -> Path:
+                     realism: Realism = Realism.OFF,
+                     map_scenes: Callable[[Callable, list[int]], Iterable[dict]] = map) -> Path:
     """Write a cdrgp-boxes-v1 set of `n_scenes` scenes to `out_dir` (created; refused
     when it already holds a set) and return it. Scene i is world seed `seed + i` of
-    `kind` ("boxes" or scenario 1–6) with the effects of `realism`, seen by the system's
-    camera twin; `on_scene(i, path)` is called after each scene is written. meta.json is
-    written last; `system` names the system file the rig came from (recorded in
-    meta.json; the realism is not: the format's meta keys are fixed)."""
+    `kind` ("boxes" or scenario 1–6) with the effects of `realism` (library objects from
+    the library's "train" split: the "eval" one is held out), seen by the system's
+    camera twin. `map_scenes(fn, seeds)` yields fn(seed) for each seed in turn (default
+    the builtin map; the CLI passes cell.fanout.map_ordered: worker processes or Ray, and
+    a progress bar); the scenes are written here, as they come. meta.json is written
+    last; `system` names the system file the rig came from (recorded in meta.json; the
+    realism is not: the format's meta keys are fixed)."""
     if n_scenes < 1:
         raise ValueError(f"n_scenes must be >= 1, got {n_scenes}")
     name = kind_name(kind)  # refuses a bad kind before anything is written
@@ -151,13 +176,9 @@ def generate_dataset(rig: CaptureRig, system: str, kind: DatasetKind, n_scenes: 
         raise FileExistsError(f"{out} already holds a dataset; choose an empty folder")
     out.mkdir(parents=True, exist_ok=True)
     seeds = [seed + i for i in range(n_scenes)]
-    for i, world_seed in enumerate(seeds):
-        world = world_of(kind, world_seed, realism)
-        pose = jittered_pose(rig.T_base_cam, world_seed) if camera_pose_jitter else None
-        path = scene_path(out, i)
-        save_scene(path, render_scene(world, rig, world_seed, pose))
-        if on_scene is not None:
-            on_scene(i, path)
+    scenes = map_scenes(partial(set_scene, rig, kind, camera_pose_jitter, realism), seeds)
+    for i, scene in enumerate(scenes):
+        save_scene(scene_path(out, i), scene)
     save_meta(out, {
         "format": FORMAT, "camera": rig.camera.model, "system": str(system),
         "voxel_size_m": rig.voxel_size_m, "classes": list(CLASSES),
