@@ -28,7 +28,7 @@ model: $(SETUP_STAMP)
 	cp runs/perception/boxes/model.pt models/boxes/policy.pt
 
 # Generate the AiNSTEC open sets (scenarios 1-6 mixed, realism on, camera jitter) and train the
-# class-agnostic models/open/policy.pt (~45-60 min alone on 2 cores; configs/perception/open.yaml).
+# class-agnostic models/open/policy.pt (~35 min alone on 2 cores, README; configs/perception/open.yaml).
 model-open: $(SETUP_STAMP)
 	$(VENV)/bin/cell dataset generate --camera ainstec_pro_l_200 --kind open --realism on --jitter --scenes 640 --seed 10000 --workers 2 --out data/open/train
 	$(VENV)/bin/cell dataset generate --camera ainstec_pro_l_200 --kind open --realism on --jitter --scenes 40 --seed 110000 --workers 2 --out data/open/val
