@@ -408,7 +408,8 @@ def cmd_eval_segmentation(args) -> int:
     try:
         result = eval_segmentation(system, args.method, _kind(args.scenario), args.scenes,
                                    TEST_SEED if args.seed is None else args.seed, args.checkpoint,
-                                   overrides, args.realism, args.workers, args.ray)
+                                   overrides, args.realism, args.workers, args.ray,
+                                   _viz_target(args))
     except (ValueError, InvalidCheckpoint) as exc:  # a checkpoint that does not fit the method
         print(f"cell: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -457,7 +458,7 @@ def cmd_eval_table(args) -> int:
     try:
         rows = eval_table(args.camera, scenarios, args.method, args.scenes,
                           TEST_SEED if args.seed is None else args.seed, args.checkpoint, overrides,
-                          args.realism, args.workers, args.ray)
+                          args.realism, args.workers, args.ray, _viz_target(args))
     except (ValueError, InvalidCheckpoint) as exc:  # a checkpoint that does not fit the method
         print(f"cell: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -734,6 +735,7 @@ def build_parser() -> argparse.ArgumentParser:
     _fanout_args(es)
     _set_arg(es)
     _realism_arg(es)
+    _viz_args(es)
     es.set_defaults(func=cmd_eval_segmentation)
     et = esub.add_parser("table", help="methods x cameras x scenarios on shared scenes (JSON rows)")
     et.add_argument("--method", nargs="+", choices=METHODS, default=list(METHODS))
@@ -746,6 +748,7 @@ def build_parser() -> argparse.ArgumentParser:
     _fanout_args(et)
     _set_arg(et)
     _realism_arg(et)
+    _viz_args(et)
     et.set_defaults(func=cmd_eval_table)
     eg = esub.add_parser("grasping", help="whole simulated cells per episode: recognition, grasp "
                          "success, clearance, picks per hour, failure reasons (JSON)")

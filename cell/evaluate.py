@@ -17,6 +17,7 @@ from pydantic import ValidationError
 from cell.config import PerceptionCfg, SystemConfig, load_system
 from cell import progress
 from cell.fanout import map_ordered
+from cell.viz import VizTarget, recording
 from cell.wiring import T_base_cam_of, build_detector, capture_rig_of_system, pick_area_of
 from perception.deproject import frame_to_cloud
 from perception.evaluation import evaluate, recognition_rate
@@ -46,13 +47,14 @@ def eval_segmentation(cfg_path: Path, method: str | None, scenario, n_scenes: in
                       seed: int = TEST_SEED, checkpoint: str | None = None,
                       overrides: dict[str, str] | None = None,
                       realism: Realism = Realism.OFF, workers: int = 1,
-                      ray_address: str | None = None) -> dict:
+                      ray_address: str | None = None, viz: VizTarget | None = None) -> dict:
     """Class-agnostic AP / AP50 / AP25 (ScanNet protocol) and recognition rate of one
     detector (default: the system's) on `n_scenes` fresh scenes of `scenario`, made
-    harder by `realism`; its wall-clock `ms_per_scene` apart under `timing`."""
+    harder by `realism`; its wall-clock `ms_per_scene` apart under `timing`. `viz`: a
+    Rerun recording per scene (cell.viz)."""
     method = method or load_system(cfg_path).system.perception.method
     table = eval_table([str(cfg_path)], [scenario], [method], n_scenes, seed, checkpoint,
-                       overrides, realism, workers, ray_address)
+                       overrides, realism, workers, ray_address, viz)
     return table["rows"][0] | {"timing": {"ms_per_scene": table["timing"][0]["ms_per_scene"]}}
 
 
@@ -161,12 +163,12 @@ def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes
                seed: int = TEST_SEED, checkpoint: str | None = None,
                overrides: dict[str, str] | None = None,
                realism: Realism = Realism.OFF, workers: int = 1,
-               ray_address: str | None = None) -> dict:
+               ray_address: str | None = None, viz: VizTarget | None = None) -> dict:
     """Every method on the same rendered scenes: `rows`, one per method × camera ×
     scenario (fields as `eval_segmentation`, plus `set`: the perception `overrides`, and
     `realism`, when given), and `timing`, the rows' wall-clock `ms_per_scene` in the same
     order. Each scene is rendered once for all methods, one task per scene (cell.fanout:
-    `workers` processes or Ray at `ray_address`)."""
+    `workers` processes or Ray at `ray_address`). `viz`: a Rerun recording per scene."""
     overrides = overrides or {}
     systems = [system_of_camera(camera) for camera in cameras]
     # Checked here, before any task starts: a bad override is a ValueError of this call.
@@ -174,7 +176,7 @@ def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes
     jobs = [(str(cfg_path), scenario, seed + i) for cfg_path in systems for scenario in scenarios
             for i in range(n_scenes)]
     task = partial(_scene_detections, tuple(methods), checkpoint,
-                   tuple(sorted(overrides.items())), realism)
+                   tuple(sorted(overrides.items())), realism, viz)
     scenes = iter(map_ordered(task, jobs, workers, ray_address, "eval", "scene"))
     rows, timing = [], []
     for cfg_path in systems:
@@ -226,10 +228,11 @@ def _detectors(cfg_path: str, methods: tuple[str, ...], checkpoint: str | None,
 
 def _scene_detections(methods: tuple[str, ...], checkpoint: str | None,
                       overrides: tuple[tuple[str, str], ...], realism: Realism,
+                      viz: VizTarget | None,
                       job: tuple[str, object, int]) -> tuple[int, np.ndarray, dict]:
     """One scene of `eval_table` (a task): the objects of at least N_θ points, the
     ground-truth instances, and per method (point indices, scores, detect ms) of what it
-    found."""
+    found; with `viz`, a Rerun recording of the scene (its own, so tasks stay apart)."""
     from simulators.dataset import render_scene, world_of
 
     cfg_path, scenario, scene_seed = job
@@ -238,10 +241,14 @@ def _scene_detections(methods: tuple[str, ...], checkpoint: str | None,
     cloud = PointCloud(scene["xyz"].astype(np.float64), scene["rgb"])
     gt = scene["instance"].astype(np.int64)
     _, counts = np.unique(gt[gt >= 0], return_counts=True)
-    found = {}
+    found, seen = {}, {}
     for m, det in detectors.items():
         t0 = time.perf_counter()
-        instances = det.detect(cloud, area.min_m, area.max_m)
+        seen[m] = instances = det.detect(cloud, area.min_m, area.max_m)
         found[m] = ([i.point_idx for i in instances], [i.score for i in instances],
                     (time.perf_counter() - t0) * 1e3)
+    if viz is not None:
+        name = f"{Path(cfg_path).stem}-scenario{scenario}-seed{scene_seed}"
+        with recording(viz.per_run(name), name, timeline="scene") as rec:
+            rec.log_eval_scene(scene_seed, cloud, gt, seen)
     return int(np.count_nonzero(counts >= n_theta)), gt, found

@@ -27,7 +27,10 @@ Entity paths (base frame, metres; README "Looking inside a running cell"):
     timings/<name>             perception_ms, planning_ms, grasp_ms, wall_s, sim_s
 
 Timelines: `cycle` (or `frame` for `cell detect`), `sim_time` (the twins' clock) and
-`wall_time` (seconds since the recording began).
+`wall_time` (seconds since the recording began). `cell eval segmentation|table` record each
+scene on its own (`scene` timeline, its world seed): world/cloud, world/ground_truth (the
+objects' points, coloured and class-id'd by object) and world/instances/<method>/points and
+/centres for every method evaluated.
 """
 
 from __future__ import annotations
@@ -248,14 +251,35 @@ class CellViz:
         inside = inside[::max(1, math.ceil(len(inside) / MAX_CLOUD_POINTS))]
         emit("world/cloud", rr.Points3D(p[inside], colors=None if cloud.rgb is None
                                         else cloud.rgb[inside], radii=0.001))
+        self._log_instances("world/instances", p, instances)
+
+    def _log_instances(self, path: str, p: np.ndarray, instances: list[Instance]) -> None:
+        """`path`/points (each instance in its colour) and `path`/centres (C_i, id and SC)."""
+        rr, emit = self.rr, self.stream.log
         colours = list(_colours(instances).values())
         idx = [inst.point_idx for inst in instances]
-        emit("world/instances/points", rr.Points3D(
+        emit(f"{path}/points", rr.Points3D(
             p[np.concatenate(idx)] if idx else np.zeros((0, 3)), radii=0.0015,
             colors=np.repeat(colours, [len(i) for i in idx], axis=0) if idx else None))
-        emit("world/instances/centres", rr.Points3D(
+        emit(f"{path}/centres", rr.Points3D(
             [inst.center_base for inst in instances], colors=colours or None, radii=0.004,
             labels=[f"{inst.instance_id}: SC {inst.score:.2f}" for inst in instances]))
+
+    def log_eval_scene(self, seed: int, cloud: PointCloud, gt: np.ndarray,
+                       found: dict[str, list[Instance]]) -> None:
+        """One scene of `cell eval segmentation|table` on the `scene` timeline (its world
+        seed): the labelled cloud, its objects in their ground-truth colours, and per
+        method what it found (world/instances/<method>)."""
+        rr, emit = self.rr, self.stream.log
+        self._at("scene", seed, time.perf_counter(), None)
+        p = cloud.p_base
+        emit("world/cloud", rr.Points3D(p, colors=cloud.rgb, radii=0.001))
+        obj = np.flatnonzero(gt >= 0)
+        emit("world/ground_truth", rr.Points3D(
+            p[obj], radii=0.0015, colors=np.array(PALETTE)[gt[obj] % len(PALETTE)],
+            class_ids=gt[obj]))
+        for method, instances in found.items():
+            self._log_instances(f"world/instances/{method}", p, instances)
 
     def log_grasps(self, plans: list[GraspPlan], instances: list[Instance],
                    chosen: GraspCandidate | None, gripper: GripperGeometry) -> None:

@@ -172,3 +172,18 @@ def test_cell_detect_records_each_frame(tmp_path, capsys):
         [len(f["instances"]) for f in found]
     assert [len(values(r, "Boxes3D:half_sizes")) for r in rows["world/grasps/chosen"]] == \
         [0 if f["grasp"] is None else 2 for f in found]
+
+
+def test_eval_segmentation_records_each_scene(tmp_path, capsys):
+    rc = main(["eval", "segmentation", "--camera", "realsense_d455", "--method", "cdrgp",
+               "--scenario", "6", "--scenes", "2", "--json", "--viz-save", str(tmp_path / "e.rrd")])
+    assert rc == EXIT_OK
+    result = json.loads(capsys.readouterr().out)
+    files = sorted(p.name for p in tmp_path.glob("e-*.rrd"))
+    assert files == ["e-system2-scenario6-seed200000.rrd", "e-system2-scenario6-seed200001.rrd"]
+    rows = read_rrd(tmp_path / files[0], "scene")
+    for path in ("world/cloud", "world/ground_truth", "world/instances/cdrgp/points",
+                 "world/instances/cdrgp/centres"):
+        assert [r["scene"] for r in rows[path]] == [200000], path
+    assert len(values(rows["world/instances/cdrgp/centres"][0], "Points3D:labels")) > 0
+    assert result["n_scenes"] == 2
