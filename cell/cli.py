@@ -520,7 +520,7 @@ def _viz_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--viz-connect", metavar="URL", help="log to a running Rerun viewer, e.g. "
                    "rerun+http://127.0.0.1:9876/proxy")
     p.add_argument("--viz-save", metavar="FILE.rrd", help="write a Rerun recording (evaluations: "
-                   "one file per episode, FILE-<episode>.rrd)")
+                   "one file per episode or scene, FILE-<name>.rrd)")
 
 
 def _viz_target(args):

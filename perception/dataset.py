@@ -124,9 +124,10 @@ def validate_meta(meta: Any, where: str = "meta.json") -> None:
     if meta["classes"] != list(CLASSES):
         raise DatasetError(f"{where}: classes {meta['classes']} differ from this build's "
                            f"{list(CLASSES)}")
-    if _KIND_RE.fullmatch(meta["kind"]) is None:
-        raise DatasetError(f"{where}: kind must be 'boxes', 'open' or 'scenario<N>', "
-                           f"found {meta['kind']!r}")
+    try:
+        scenario_of(meta["kind"], 0)  # the kind's check; the seed does not matter here
+    except DatasetError as exc:
+        raise DatasetError(f"{where}: {exc}") from None
     seeds = meta["seeds"]
     if not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
         raise DatasetError(f"{where}: seeds must be integers")
