@@ -738,6 +738,8 @@ class CellController:
                 return "selected"
         self._note_refused(refused)
         self._go_home_if_away()  # the last retreat may have skipped home (overlapped capture)
+        if self.rec.overlapped:
+            return self._confirm_at_home()
         gone = self.given_up_spots()
         if not ranked:
             self.end_reason = f"no instance scores >= C_theta={s.perception.c_theta}"
@@ -751,6 +753,17 @@ class CellController:
         self.rec.outcome = "done"
         self.rec.reason = self.end_reason
         return "nothing_left"
+
+    def _confirm_at_home(self) -> str:
+        """The frame that would end the run was taken during the carry, before the object
+        was let go: one that bounced out of the bin onto the table since is in none of it
+        (MuJoCo, System I scenario 2 seed 63: an arch slid off the pile into the pick area
+        after the last frame said the table was clear). Capture and select again at home."""
+        log.info("nothing left in the frame taken during the carry: capturing again at home")
+        self._capture()
+        self._detect()
+        self.rec.overlapped, self.rec.rejected = False, []
+        return self._select()
 
     def _note_refused(self, refused: dict[int, list[str]]) -> None:
         """Grasp candidates that IK or trajectory planning refused, per instance."""
