@@ -86,6 +86,7 @@ def _bench_run(speed_factor: float, physics: str | None, overlap: bool,
         r = run_cell(cfg, devices, opts, Path(out))
         cycles = [json.loads(line) for line in
                   (Path(out) / "cycles.jsonl").read_text().splitlines() if line]
+    devices.sim.come_to_rest()
     run = ({k: r[k] for k in ("scenario", "seed", "objects_total", "objects_picked",
                               "attempts", "end_state", "sim_s")}
            | {"config": config, "physics": physics or cfg.system.sim.physics,

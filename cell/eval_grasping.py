@@ -98,8 +98,9 @@ def _episode(physics: str | None, speed_factor: float, overlap: bool, viz: VizTa
         cycles = [json.loads(x) for x in (Path(out) / "cycles.jsonl").read_text().splitlines()]
     reasons = Counter(_reason_key(c["outcome"], c.get("reason", "")) for c in cycles
                       if c.get("outcome") in FAILED)
+    devices.sim.come_to_rest()  # a can still rolling in the bin counts once it rests
     # Let go over the bin (the cell's "placed") but not at rest in it at the end:
-    # bounced or slid out, or still moving when the run ended.
+    # bounced or slid out, or still moving END_REST_MAX_S after the run ended.
     missing = report["objects_picked"] - devices.sim.objects_placed
     if missing > 0:
         reasons["placed: released over the bin, not at rest in it"] += missing

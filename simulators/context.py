@@ -14,6 +14,7 @@ from simulators.world import World
 
 # A hold no one releases (its holder died) lets time go on after this much wall time.
 HOLD_MAX_WALL_S = 10.0
+END_REST_MAX_S = 5.0  # after a run, wait at most this long (simulated) for objects to rest
 
 
 @dataclass
@@ -79,6 +80,12 @@ class SimContext:
         if hold is not None:  # outside the lock: the holder captures meanwhile
             hold.reached.set()
             hold.released.wait(HOLD_MAX_WALL_S)
+
+    def come_to_rest(self, max_s: float = END_REST_MAX_S) -> float:
+        """After a run, before counting objects_placed: with physics, let what still moves
+        come to rest (MujocoPhysics.come_to_rest); nothing moves on the geometric twins.
+        Returns the simulated seconds waited."""
+        return 0.0 if self.physics is None else self.physics.come_to_rest(self, max_s)
 
     def hold_at(self, t_s: float) -> "SimHold":
         """Stop simulated time at t_s (when an advance reaches it) until the hold is

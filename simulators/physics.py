@@ -839,6 +839,19 @@ class MujocoPhysics:
             self._attempt.reason = self.last_reason
         return self.last_reason
 
+    def come_to_rest(self, sim: SimContext, max_s: float) -> float:
+        """After a run: simulated time passes (through sim.advance) until nothing moves
+        for SETTLE_REST_S, at most max_s, so that an object still rolling in the bin when
+        the cell finished counts once it rests there (MuJoCo, System I scenario 4 seed 0
+        with a 280 mm bin: the long can). Returns the seconds it took."""
+        waited = rest = 0.0
+        while waited < max_s and rest < SETTLE_REST_S:
+            sim.advance(RELEASE_CHUNK_S)
+            waited += RELEASE_CHUNK_S
+            rest = rest + RELEASE_CHUNK_S if self.all_at_rest() else 0.0
+        self._check_placed()
+        return waited
+
     # ------------------------------------------------------------ report
     def counters(self) -> dict:
         """What the physics cost so far: `steps` (settling included), `wall_s` (advance():

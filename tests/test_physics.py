@@ -214,6 +214,21 @@ def test_a_bowl_too_wide_for_the_open_jaws_is_pinched_at_its_rim_and_placed(cfg2
     assert cell.sim.objects_placed == 1 and not bowl.on_table
 
 
+def test_an_object_still_rolling_in_the_bin_counts_once_it_rests(cfg2):
+    world = scene([("ball", 0.45, 0.0, 0.0)])
+    ball = world.objects[0]  # moved onto the bin's floor (5 mm), off its middle
+    x, y = BIN_TCP[0] - 0.06, BIN_TCP[1] + 0.06
+    ball.T_base_obj[:3, 3] = [x, y, world.table_height_at(x, y) + 0.006]
+    cell = Cell(world, cfg2)  # settled: at rest on the floor
+    b = cell.physics._bodies[0]
+    cell.physics.data.qvel[b.qvel_adr:b.qvel_adr + 3] = [0.4, -0.3, 0.0]  # the cell has finished
+    cell.sim.advance(0.04)
+    assert cell.sim.objects_placed == 0  # rolling: not yet at rest in the bin
+    waited = cell.sim.come_to_rest()
+    assert 0.1 < waited < 5.0 and cell.sim.objects_placed == 1
+    assert cell.physics.all_at_rest() and not ball.on_table
+
+
 def test_closing_over_nothing_says_so(cfg2):
     cell = Cell(scene([("block_25x25x25", 0.45, 0.0, 0.0)]), cfg2)
     cell.gripper.open()
