@@ -20,7 +20,7 @@ from cell.fanout import map_ordered
 from cell.viz import VizTarget, recording
 from cell.wiring import T_base_cam_of, build_detector, capture_rig_of_system, pick_area_of
 from perception.deproject import frame_to_cloud
-from perception.evaluation import evaluate, recognition_rate
+from perception.evaluation import background_instances, evaluate, recognition_rate
 from perception.types import PerceptionParams, PointCloud
 from simulators.realism import Realism
 
@@ -199,6 +199,9 @@ def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes
                     "AP": round(100 * ap["AP"], 2), "AP50": round(100 * ap["AP50"], 2),
                     "AP25": round(100 * ap["AP25"], 2),
                     "recognition_rate": round(100 * recognition_rate(results[m], params.c_theta, min_points=params.n_theta), 2),
+                    "background_free_scenes": round(100 * float(np.mean(
+                        [background_instances(r, params.c_theta, params.n_theta) == 0
+                         for r in results[m]])), 2),
                     **({"set": dict(overrides)} if overrides else {}),
                     **({"realism": str(realism)} if realism != Realism.OFF else {}),
                 })

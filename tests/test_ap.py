@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from perception.errors import InvalidInput
-from perception.evaluation import evaluate, recognition_rate
+from perception.evaluation import background_instances, evaluate, recognition_rate
 from perception.evaluation.ap import OVERLAPS, scannet_average_precision
 
 MAIN = [round(float(t), 2) for t in OVERLAPS if not math.isclose(t, 0.25)]
@@ -201,3 +201,16 @@ def test_recognition_rate_needs_confidence_and_iou_above_half():
 def test_bad_input_is_refused(bad, match):
     with pytest.raises(InvalidInput, match=match):
         evaluate([bad])
+
+
+def test_confident_instances_on_the_background_are_counted_though_ap_ignores_them():
+    gt = scene({0: 100}, n_background=200)
+    obj = points_of(gt, 0)
+    plate = points_of(gt, -1, slice(0, 80))  # an "object" found on a base plate
+    half = np.concatenate([points_of(gt, -1, slice(100, 140)), obj[:60]])  # 40 % background
+    preds, scores = [obj, plate, half], [0.9, 0.8, 0.85]
+    assert background_instances((gt, preds, scores), c_theta=0.5) == 1
+    assert background_instances((gt, preds, scores), c_theta=0.81) == 0  # plate below C_θ
+    assert background_instances((gt, [plate[:30]], [0.9]), c_theta=0.5, min_points=60) == 0
+    # ScanNet's AP leaves the plate out as void: AP50 stays 1 with it.
+    assert evaluate([(gt, [obj, plate], [0.9, 0.8])])["AP50"] == pytest.approx(1.0)

@@ -1,5 +1,6 @@
-"""Evaluation of the perception policy (paper "Metrics"): ScanNet-protocol AP, recognition rate."""
+"""Evaluation of the perception policy (paper "Metrics"): ScanNet-protocol AP, recognition rate;
+confident instances on the background (which AP leaves out)."""
 
-from perception.evaluation.ap import evaluate, recognition_rate
+from perception.evaluation.ap import background_instances, evaluate, recognition_rate
 
-__all__ = ["evaluate", "recognition_rate"]
+__all__ = ["background_instances", "evaluate", "recognition_rate"]

@@ -188,3 +188,14 @@ def recognition_rate(scenes: Sequence[SceneInput], c_theta: float,
         found += int(np.count_nonzero(hit & kept_gt))
         total += int(np.count_nonzero(kept_gt))
     return found / total if total else float("nan")
+
+
+def background_instances(scene: SceneInput, c_theta: float,
+                         min_points: int = DEFAULT_MIN_POINTS) -> int:
+    """Predictions of one scene with score >= c_theta (and >= min_points points) that lie
+    on the background: more than half of their points are ground-truth background (the
+    table, or structure such as a base plate, cables or a wall). ScanNet's AP leaves them
+    out as void, yet a cell would try to grasp each one."""
+    s = _overlaps(scene, min_points, "scene")
+    on_void = s.void_intersection > 0.5 * s.pred_points
+    return int(np.count_nonzero(on_void & (s.scores >= c_theta)))
