@@ -230,6 +230,6 @@ def test_an_empty_frame_from_the_carry_is_confirmed_at_home(tmp_path):
     assert not world.objects_on_table()
     placed = [r for r in records if r["outcome"] == "placed"]
     assert len(placed) == report["objects_total"] + 1
-    assert all(r["overlapped"] for r in placed[1:-1])  # the frames before: from the carry
-    # The bounced object's cycle: the frame at home, where it lay alone on the table.
-    assert not placed[-1]["overlapped"] and placed[-1]["n_instances"] == 1
+    assert all(r["overlapped"] for r in placed[1:])  # every frame but the first: a move's
+    # The bounced object's cycle: its first frame showed nothing, the new one the object.
+    assert placed[-1]["n_instances"] == 1 and placed[-1]["chosen"] is not None
