@@ -654,14 +654,22 @@ class MujocoPhysics:
 
     def _update_table_flags(self) -> None:
         """on_table of every object neither held nor placed: False once it fell off the
-        table or is in the bin (placed once it rests there)."""
+        table or is in the bin (placed once it rests there), True again when it rolls or
+        bounces out of the bin onto the table (the camera twin renders only objects on the
+        table: a can that rolled out of the bin was invisible). Touches the world when a
+        flag changed."""
+        changed = False
         for b in self._bodies:
             oid = b.obj.obj_id
             if oid == self.held_obj_id or oid in self._placed:
                 continue
             centre = self._centre(b)
-            b.obj.on_table = (centre[2] > self.world.table_height_at(centre[0], centre[1])
-                              - OFF_TABLE_DROP_M and not self._in_place_region(centre))
+            on_table = bool(centre[2] > self.world.table_height_at(centre[0], centre[1])
+                            - OFF_TABLE_DROP_M and not self._in_place_region(centre))
+            changed |= on_table != b.obj.on_table
+            b.obj.on_table = on_table
+        if changed:
+            self.world.touch()
 
     def _centre(self, b: _Body) -> np.ndarray:
         """Centre of mass, base frame."""
@@ -689,6 +697,7 @@ class MujocoPhysics:
         if self._since_check_s >= 0.05:
             self._since_check_s = 0.0
             self._check_placed()
+            self._update_table_flags()
 
     def _slipped(self, obj_id: int) -> None:
         self.held_obj_id, self._held = None, set()

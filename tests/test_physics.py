@@ -214,19 +214,46 @@ def test_a_bowl_too_wide_for_the_open_jaws_is_pinched_at_its_rim_and_placed(cfg2
     assert cell.sim.objects_placed == 1 and not bowl.on_table
 
 
+def kick(cell: Cell, v_m_s: list[float], dt_s: float = 0.02) -> None:
+    """Give the first object velocity v_m_s with a force over dt_s (a user force wakes a
+    sleeping body in MuJoCo; writing qvel would not)."""
+    b = cell.physics._bodies[0]
+    mass = float(cell.physics.model.body_mass[b.body_id])
+    force = mass * (np.asarray(v_m_s, float) / dt_s + [0.0, 0.0, 9.81])
+    cell.physics.data.xfrc_applied[b.body_id, :3] = force
+    cell.sim.advance(dt_s)
+    cell.physics.data.xfrc_applied[b.body_id, :3] = 0.0
+
+
 def test_an_object_still_rolling_in_the_bin_counts_once_it_rests(cfg2):
     world = scene([("ball", 0.45, 0.0, 0.0)])
     ball = world.objects[0]  # moved onto the bin's floor (5 mm), off its middle
     x, y = BIN_TCP[0] - 0.06, BIN_TCP[1] + 0.06
     ball.T_base_obj[:3, 3] = [x, y, world.table_height_at(x, y) + 0.006]
     cell = Cell(world, cfg2)  # settled: at rest on the floor
-    b = cell.physics._bodies[0]
-    cell.physics.data.qvel[b.qvel_adr:b.qvel_adr + 3] = [0.4, -0.3, 0.0]  # the cell has finished
-    cell.sim.advance(0.04)
+    kick(cell, [0.4, -0.3, 0.0])  # the cell has finished
     assert cell.sim.objects_placed == 0  # rolling: not yet at rest in the bin
     waited = cell.sim.come_to_rest()
     assert 0.1 < waited < 5.0 and cell.sim.objects_placed == 1
     assert cell.physics.all_at_rest() and not ball.on_table
+
+
+def test_an_object_that_bounces_out_of_the_bin_is_on_the_table_again(cfg2):
+    world = scene([("ball", 0.45, 0.0, 0.0)])
+    ball = world.objects[0]  # let go into the bin: it bounces up and over the +x wall
+    x, y = BIN_TCP[0], BIN_TCP[1]
+    ball.T_base_obj[:3, 3] = [x, y, world.table_height_at(x, y) + 0.006]
+    cell = Cell(world, cfg2)
+    kick(cell, [0.9, 0.0, 1.4])
+    seen = []  # (over the bin, on the table, world version) every 50 ms
+    for _ in range(40):
+        cell.sim.advance(0.05)
+        seen.append((abs(ball.T_base_obj[0, 3] - x) < 0.1, ball.on_table, world.version))
+    centre = ball.T_base_obj[:3, 3]
+    assert centre[0] > x + 0.11 and centre[2] > world.table_height_at(*centre[:2]) - 0.01
+    assert any(over and not on for over, on, _ in seen)  # in the air over the bin: not on the table
+    assert ball.on_table and cell.sim.objects_placed == 0  # out on the table: the camera renders it
+    assert seen[-1][2] > seen[0][2]
 
 
 def test_closing_over_nothing_says_so(cfg2):
