@@ -43,8 +43,10 @@ def test_cli_eval_segmentation_prints_the_figures():
                           capture_output=True, text=True, cwd=REPO, timeout=300)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
-    for key in ("AP", "AP50", "AP25", "recognition_rate", "n_scenes", "n_objects"):
+    for key in ("AP", "AP50", "AP25", "recognition_rate", "background_free_scenes", "n_scenes",
+                "n_objects"):
         assert key in result
+    assert result["background_free_scenes"] == 100.0  # nothing but the table around the blocks
     assert result["timing"]["ms_per_scene"] > 0  # wall-clock, apart from the figures
     assert result["n_scenes"] == 2 and result["n_objects"] >= 8
     assert result["AP50"] >= 80.0  # clean blocks apart: the shipped model finds them
