@@ -535,8 +535,9 @@ def _viz_target(args):
         raise SystemExit(EXIT_CONFIG) from None
 
 
-def _realism_arg(p: argparse.ArgumentParser) -> None:
-    """--realism on|off|LIST: the twins' realism knob (simulators/realism.py)."""
+def _realism_arg(p: argparse.ArgumentParser, default: str) -> None:
+    """--realism on|off|LIST: the twins' realism knob (simulators/realism.py); `cell eval`
+    defaults to on (the scenes a real cell meets), dataset generation to off."""
 
     def realism(text: str):
         from simulators.realism import Realism
@@ -546,8 +547,8 @@ def _realism_arg(p: argparse.ArgumentParser) -> None:
         except ValueError as exc:
             raise argparse.ArgumentTypeError(str(exc)) from None
 
-    p.add_argument("--realism", type=realism, default="off", metavar="on|off|LIST",
-                   help="harder twin scenes and frames (README: Realistic twins): on, off, or "
+    p.add_argument("--realism", type=realism, default=default, metavar="on|off|LIST",
+                   help=f"harder twin scenes and frames (default {default}; README: Realistic twins): on, off, or "
                         "a comma list of print, one_colour, table, background, sensor, library "
                         "(library: objects of the held-out split; dataset generate: the train split)")
 
@@ -716,7 +717,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "open (each scene's scenario drawn from its seed; needs --realism on)")
     dg.add_argument("--jitter", action="store_true", help="jitter the camera pose per scene")
     _fanout_args(dg)
-    _realism_arg(dg)
+    _realism_arg(dg, "off")
     dg.set_defaults(func=cmd_dataset_generate)
 
     t = sub.add_parser("train", help="train the policy network (configs/perception/boxes.yaml)")
@@ -734,7 +735,7 @@ def build_parser() -> argparse.ArgumentParser:
     es.add_argument("--json", action="store_true", help="one JSON object")
     _fanout_args(es)
     _set_arg(es)
-    _realism_arg(es)
+    _realism_arg(es, "on")
     _viz_args(es)
     es.set_defaults(func=cmd_eval_segmentation)
     et = esub.add_parser("table", help="methods x cameras x scenarios on shared scenes (JSON rows)")
@@ -747,7 +748,7 @@ def build_parser() -> argparse.ArgumentParser:
     et.add_argument("--json", action="store_true", help="one-line JSON")
     _fanout_args(et)
     _set_arg(et)
-    _realism_arg(et)
+    _realism_arg(et, "on")
     _viz_args(et)
     et.set_defaults(func=cmd_eval_table)
     eg = esub.add_parser("grasping", help="whole simulated cells per episode: recognition, grasp "

@@ -46,7 +46,7 @@ def system_of_camera(camera: str) -> Path:
 def eval_segmentation(cfg_path: Path, method: str | None, scenario, n_scenes: int,
                       seed: int = TEST_SEED, checkpoint: str | None = None,
                       overrides: dict[str, str] | None = None,
-                      realism: Realism = Realism.OFF, workers: int = 1,
+                      realism: Realism = Realism.ON, workers: int = 1,
                       ray_address: str | None = None, viz: VizTarget | None = None) -> dict:
     """Class-agnostic AP / AP50 / AP25 (ScanNet protocol) and recognition rate of one
     detector (default: the system's) on `n_scenes` fresh scenes of `scenario`, made
@@ -162,11 +162,11 @@ def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: in
 def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes: int,
                seed: int = TEST_SEED, checkpoint: str | None = None,
                overrides: dict[str, str] | None = None,
-               realism: Realism = Realism.OFF, workers: int = 1,
+               realism: Realism = Realism.ON, workers: int = 1,
                ray_address: str | None = None, viz: VizTarget | None = None) -> dict:
     """Every method on the same rendered scenes: `rows`, one per method × camera ×
-    scenario (fields as `eval_segmentation`, plus `set`: the perception `overrides`, and
-    `realism`, when given), and `timing`, the rows' wall-clock `ms_per_scene` in the same
+    scenario (fields as `eval_segmentation`, plus `set`: the perception `overrides`, when
+    given, and `realism`: which effects were on, default all), and `timing`, the rows' wall-clock `ms_per_scene` in the same
     order. Each scene is rendered once for all methods, one task per scene (cell.fanout:
     `workers` processes or Ray at `ray_address`). `viz`: a Rerun recording per scene."""
     overrides = overrides or {}
@@ -203,7 +203,7 @@ def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes
                         [background_instances(r, params.c_theta, params.n_theta) == 0
                          for r in results[m]])), 2),
                     **({"set": dict(overrides)} if overrides else {}),
-                    **({"realism": str(realism)} if realism != Realism.OFF else {}),
+                    "realism": str(realism),
                 })
                 timing.append({"method": m, "camera": cfg.camera.model, "scenario": scenario,
                                "ms_per_scene": round(float(np.mean(times[m])), 1)})

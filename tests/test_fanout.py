@@ -22,12 +22,13 @@ from cell.evaluate import TEST_SEED, eval_segmentation
 from cell.fanout import map_ordered
 from cell.wiring import capture_rig_of_system
 from simulators.dataset import generate_dataset
+from simulators.realism import Realism
 
 REPO = Path(__file__).resolve().parents[1]
 SYSTEM2 = REPO / "configs" / "system2.yaml"
 # The cheapest real sweep: 2 D455 scenes, the geometric baseline (~0.1 s a scene).
 SEGMENTATION = ["eval", "segmentation", "--camera", "realsense_d455", "--method", "baseline",
-                "--scenes", "2"]
+                "--scenes", "2", "--realism", "off"]
 
 
 def _cli(*args: str, pty: bool = False, prelude: str = "") -> tuple[int, str, str]:
@@ -120,7 +121,7 @@ def test_a_local_ray_gives_the_serial_figures():
     rc, out, err = _cli(*SEGMENTATION, "--json", "--ray")
     assert rc == 0, err
     ray_result = json.loads(out)  # Ray's own messages stay on stderr
-    serial = eval_segmentation(SYSTEM2, "baseline", 1, 2, TEST_SEED)
+    serial = eval_segmentation(SYSTEM2, "baseline", 1, 2, TEST_SEED, realism=Realism.OFF)
     ray_result.pop("timing"), serial.pop("timing")
     assert json.dumps(ray_result) == json.dumps(serial)
 

@@ -39,7 +39,8 @@ def test_checkpoint_predicts_per_point_outputs():
 
 def test_cli_eval_segmentation_prints_the_figures():
     proc = subprocess.run([sys.executable, "-m", "cell.cli", "eval", "segmentation", "--method", "cdrgp",
-                           "--camera", "realsense_d455", "--scenario", "1", "--scenes", "2", "--json"],
+                           "--camera", "realsense_d455", "--scenario", "1", "--scenes", "2", "--json",
+                           "--realism", "off"],
                           capture_output=True, text=True, cwd=REPO, timeout=300)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
@@ -50,6 +51,15 @@ def test_cli_eval_segmentation_prints_the_figures():
     assert result["timing"]["ms_per_scene"] > 0  # wall-clock, apart from the figures
     assert result["n_scenes"] == 2 and result["n_objects"] >= 8
     assert result["AP50"] >= 80.0  # clean blocks apart: the shipped model finds them
+    assert result["realism"] == "off"
+
+
+def test_cli_eval_runs_on_realistic_twins_by_default():
+    proc = subprocess.run([sys.executable, "-m", "cell.cli", "eval", "segmentation", "--method",
+                           "baseline", "--camera", "realsense_d455", "--scenario", "3", "--scenes",
+                           "1", "--json"], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["realism"] == "on"
 
 
 def best_iou_of(kind: str, scenario: int, seed: int, params_override: dict | None = None,
