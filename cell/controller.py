@@ -690,7 +690,7 @@ class CellController:
         self.plans.append(plan)
         return plan
 
-    def _select(self, confirm_empty: bool = True) -> str:
+    def _select(self) -> str:
         """Alg. 1: stop when max(SC) < C_θ; else plan grasps for the instances above it on
         the whole observed scene (perception.grasp_planner: candidates over yaw, offset and
         depth, checked for collisions, support, width and antipodality; failed grasps
@@ -737,8 +737,6 @@ class CellController:
                 self._spend(self._compute_s("planning", self.rec.planning_ms / 1e3))
                 return "selected"
         self._note_refused(refused)
-        if self.rec.overlapped and confirm_empty:
-            return self._confirm_at_home()
         self._go_home_if_away()  # the last retreat may have skipped home (overlapped capture)
         gone = self.given_up_spots()
         if not ranked:
@@ -753,23 +751,6 @@ class CellController:
         self.rec.outcome = "done"
         self.rec.reason = self.end_reason
         return "nothing_left"
-
-    def _confirm_at_home(self) -> str:
-        """The frame that would end the run was taken during the carry, before the object
-        was let go: one that bounced out of the bin onto the table since is in none of it
-        (MuJoCo, System I scenario 2 seed 63: an arch slid off the pile after the last frame
-        said the table was clear). A new frame, taken as the arm leaves the bin for home
-        (out of view, so perception overlaps the move), and select again."""
-        log.info("nothing left in the frame taken during the carry: a new frame on the way home")
-        home = self.dev.model.spec.home_rad
-        if np.max(np.abs(self.dev.arm.get_joint_positions() - home)) > 1e-3:
-            move = self._joint_move(home, "home")
-            self._start_prefetch(move, held_radius_m=0.0)
-            self._execute([move])
-        self._capture()
-        self._detect()
-        self.rec.rejected = []  # those of the old frame
-        return self._select(confirm_empty=False)
 
     def _note_refused(self, refused: dict[int, list[str]]) -> None:
         """Grasp candidates that IK or trajectory planning refused, per instance."""

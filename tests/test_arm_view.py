@@ -200,36 +200,3 @@ def test_a_carry_that_stays_in_view_is_not_overlapped():
     assert 0 < i < len(out_of_view.q_rad)
     assert view.occluded_by(model, out_of_view.q_rad[i - 1])
     assert not any(view.occluded_by(model, q) for q in out_of_view.q_rad[i:])
-
-
-def test_an_empty_frame_from_the_carry_is_confirmed_at_home(tmp_path):
-    """The frame taken during the last carry shows a clear table; the object let go then
-    falls back onto the table (as one that bounces out of the bin): the cell captures
-    again at home, sees it and picks it, instead of ending on the stale frame."""
-    cfg = with_cell(load_system(CONFIGS / "system1.yaml"), overlap_capture=True)
-    devices = build_devices(cfg, sim=True, scenario=1, seed=0, speed_factor=math.inf)
-    world, gripper = devices.sim.world, devices.gripper
-    back = world.objects[0]
-    T_start, opened = back.T_base_obj.copy(), gripper.open
-    bounced: list[int] = []
-
-    def open_and_bounce(timeout_s: float = 5.0):
-        result = opened(timeout_s=timeout_s)
-        if not bounced and not world.objects_on_table():  # the last object was let go
-            back.T_base_obj, back.on_table = T_start.copy(), True
-            world.touch()
-            bounced.append(back.obj_id)
-        return result
-
-    gripper.open = open_and_bounce
-    report = run_cell(cfg, devices, RunOptions(sim=True, scenario=1, seed=0, max_cycles=20,
-                                               speed_factor=math.inf), tmp_path)
-    records = [json.loads(line) for line in (tmp_path / "cycles.jsonl").read_text().splitlines()]
-    assert bounced and report["end_state"] == "done"
-    assert report["objects_picked"] == report["objects_total"] + 1  # picked once more
-    assert not world.objects_on_table()
-    placed = [r for r in records if r["outcome"] == "placed"]
-    assert len(placed) == report["objects_total"] + 1
-    assert all(r["overlapped"] for r in placed[1:])  # every frame but the first: a move's
-    # The bounced object's cycle: its first frame showed nothing, the new one the object.
-    assert placed[-1]["n_instances"] == 1 and placed[-1]["chosen"] is not None
