@@ -38,6 +38,7 @@ from cell.prefetch import Prefetch, Prefetched
 from cell.wiring import Devices, T_base_cam_of, gripper_geometry_of, pick_area_of
 from hal.base import ArmState, Frame
 from hal.errors import DeviceError, DeviceFault
+from motion.clearance import first_hit
 from motion.errors import MotionError
 from motion.ik import solve_ik
 from motion.trajectory import plan_joint_move, plan_linear_move
@@ -59,6 +60,10 @@ log = logging.getLogger("cell")
 # (MuJoCo, System I scenario 4 seed 0: the 200 mm can, 0.10 m reach, showed at the edge of
 # the pick area in the carry's frame with no margin).
 HELD_MARGIN_M = 0.04
+# Transits (joint moves to above the object) keep the arm and open gripper this far from
+# the observed scene, or go over it this high above its highest point (motion.clearance).
+TRANSIT_CLEARANCE_M = 0.01
+TRANSIT_OVER_M = 0.05
 
 
 def pregrasp_pose(grasp: GraspCandidate, approach_height_m: float) -> np.ndarray:
@@ -759,7 +764,10 @@ class CellController:
                                       f"{len(problems)} candidate(s): {problems[0]}"})
 
     def _plan_approach(self, grasp: GraspCandidate) -> list[JointTrajectory]:
-        """Joint move to the pre-grasp pose above the object, then straight down the tool axis."""
+        """Joint move to the pre-grasp pose above the object, then straight down the tool
+        axis. A joint move whose arm or open gripper would come within TRANSIT_CLEARANCE_M
+        of the observed scene (the grasped instance aside) goes over it instead
+        (`_transit_over_scene`)."""
         T_grasp = grasp.T_base_tcp
         T_pre = pregrasp_pose(grasp, self.cfg.system.motion.approach_height_m)
         home = self.dev.model.spec.home_rad
@@ -768,9 +776,46 @@ class CellController:
             problem = self.dev.safety.check_pose(T)
             if problem:
                 raise MotionError(problem)
-        transit = self._joint_move(q_pre, "transit")
+        others = self._scene_without(grasp)
+        transit = [self._joint_move(q_pre, "transit")]
+        if first_hit(self.dev.model, transit[0].q_rad, others, TRANSIT_CLEARANCE_M) is not None:
+            transit = self._transit_over_scene(T_pre, q_pre, others)
         descend = self._linear_move(q_pre, T_grasp, "descend")
-        return [transit, descend]
+        return [*transit, descend]
+
+    def _scene_without(self, grasp: GraspCandidate) -> np.ndarray:
+        """Points of the observed scene but those of the grasped instance (or pair)."""
+        scene = self._scene()
+        mine = [grasp.instance_id, grasp.checks.get("pair_with")]
+        return scene.p_base[~np.isin(scene.label, [i for i in mine if i is not None])]
+
+    def _transit_over_scene(self, T_pre: np.ndarray, q_pre: np.ndarray,
+                            others: np.ndarray) -> list[JointTrajectory]:
+        """Up to TRANSIT_OVER_M above the highest observed point (straight up first when
+        lower), across by a joint move, straight down to the pre-grasp pose; MotionError
+        when that too comes near the scene."""
+        z = float(others[:, 2].max(initial=T_pre[2, 3])) + TRANSIT_OVER_M
+        moves, q = [], self.dev.arm.get_joint_positions()
+        T_now = self.dev.model.fk(q)
+        if T_now[2, 3] < z:
+            T_up = T_now.copy()
+            T_up[2, 3] = z
+            moves.append(self._linear_move(q, T_up, "transit_up"))
+            q = moves[-1].q_rad[-1]
+        T_over = T_pre.copy()
+        T_over[2, 3] = max(z, T_pre[2, 3])
+        q_over = self._ik(T_over, q_pre)
+        moves.append(self._timed_plan(plan_joint_move, q, q_over, self.limits, label="transit"))
+        if T_over[2, 3] > T_pre[2, 3]:
+            moves.append(self._linear_move(q_over, T_pre, "transit_down"))
+        for move in moves:
+            hit = first_hit(self.dev.model, move.q_rad, others, TRANSIT_CLEARANCE_M)
+            if hit is not None:
+                k, link, p = hit
+                raise MotionError(f"{move.label} would bring the {link} within "
+                                  f"{TRANSIT_CLEARANCE_M * 1e3:.0f} mm of the scene at "
+                                  f"({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m")
+        return moves
 
     def _open_for_grasp(self) -> None:
         """Open fully, or to a rim grasp's pre-shape width: its pads pass either side of
