@@ -38,7 +38,7 @@ from cell.prefetch import Prefetch, Prefetched
 from cell.wiring import Devices, T_base_cam_of, gripper_geometry_of, pick_area_of
 from hal.base import ArmState, Frame
 from hal.errors import DeviceError, DeviceFault
-from motion.clearance import first_hit
+from motion.clearance import SceneObstacles
 from motion.errors import MotionError
 from motion.ik import solve_ik
 from motion.trajectory import plan_joint_move, plan_linear_move
@@ -776,9 +776,9 @@ class CellController:
             problem = self.dev.safety.check_pose(T)
             if problem:
                 raise MotionError(problem)
-        others = self._scene_without(grasp)
+        others = SceneObstacles(self._scene_without(grasp))
         transit = [self._joint_move(q_pre, "transit")]
-        if first_hit(self.dev.model, transit[0].q_rad, others, TRANSIT_CLEARANCE_M) is not None:
+        if others.first_hit(self.dev.model, transit[0].q_rad, TRANSIT_CLEARANCE_M) is not None:
             transit = self._transit_over_scene(T_pre, q_pre, others)
         descend = self._linear_move(q_pre, T_grasp, "descend")
         return [*transit, descend]
@@ -790,11 +790,11 @@ class CellController:
         return scene.p_base[~np.isin(scene.label, [i for i in mine if i is not None])]
 
     def _transit_over_scene(self, T_pre: np.ndarray, q_pre: np.ndarray,
-                            others: np.ndarray) -> list[JointTrajectory]:
+                            others: SceneObstacles) -> list[JointTrajectory]:
         """Up to TRANSIT_OVER_M above the highest observed point (straight up first when
         lower), across by a joint move, straight down to the pre-grasp pose; MotionError
         when that too comes near the scene."""
-        z = float(others[:, 2].max(initial=T_pre[2, 3])) + TRANSIT_OVER_M
+        z = float(others.points[:, 2].max(initial=T_pre[2, 3])) + TRANSIT_OVER_M
         moves, q = [], self.dev.arm.get_joint_positions()
         T_now = self.dev.model.fk(q)
         if T_now[2, 3] < z:
@@ -809,7 +809,7 @@ class CellController:
         if T_over[2, 3] > T_pre[2, 3]:
             moves.append(self._linear_move(q_over, T_pre, "transit_down"))
         for move in moves:
-            hit = first_hit(self.dev.model, move.q_rad, others, TRANSIT_CLEARANCE_M)
+            hit = others.first_hit(self.dev.model, move.q_rad, TRANSIT_CLEARANCE_M)
             if hit is not None:
                 k, link, p = hit
                 raise MotionError(f"{move.label} would bring the {link} within "

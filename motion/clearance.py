@@ -28,31 +28,43 @@ def capsule_point_distances(p0: np.ndarray, p1: np.ndarray, radius: np.ndarray,
     return np.linalg.norm(points[None, :, :] - nearest, axis=2) - radius[:, None]
 
 
+class SceneObstacles:
+    """The observed scene's points (N, 3), base frame, in a KD-tree built once for every
+    path checked against them."""
+
+    def __init__(self, points_base: np.ndarray) -> None:
+        self.points = np.asarray(points_base, dtype=float).reshape(-1, 3)
+        self._tree = cKDTree(self.points) if len(self.points) else None
+
+    def first_hit(self, model: RobotModel, q_path: np.ndarray,
+                  clearance_m: float) -> tuple[int, str, np.ndarray] | None:
+        """The first configuration of q_path (K, 6) at which a capsule comes within
+        clearance_m of a point: (sample index, capsule name, the point), or None. The tree
+        gives the candidates near spheres strung along each capsule (spacing at most its
+        radius); the exact capsule distance decides."""
+        if self._tree is None:
+            return None
+        for k, q in enumerate(np.asarray(q_path, dtype=float)):
+            p0, p1, r = model.capsule_arrays(q)
+            lengths = np.linalg.norm(p1 - p0, axis=1)
+            counts = np.maximum(2, np.ceil(lengths / np.maximum(r, 1e-3)).astype(int) + 1)
+            centres = np.vstack([p0[i] + np.linspace(0.0, 1.0, n)[:, None] * (p1[i] - p0[i])
+                                 for i, n in enumerate(counts)])
+            step = np.repeat(lengths / (counts - 1), counts)
+            reach = np.repeat(r, counts) + clearance_m + 0.5 * step
+            near = self._tree.query_ball_point(centres, reach)
+            candidates = np.unique(np.fromiter((j for js in near for j in js), dtype=np.int64))
+            if len(candidates) == 0:
+                continue
+            dist = capsule_point_distances(p0, p1, r, self.points[candidates])
+            hit = np.argwhere(dist < clearance_m)
+            if len(hit):
+                i, j = hit[np.argmin(dist[hit[:, 0], hit[:, 1]])]
+                return k, model.capsule_names[i], self.points[candidates[j]]
+        return None
+
+
 def first_hit(model: RobotModel, q_path: np.ndarray, points_base: np.ndarray,
               clearance_m: float) -> tuple[int, str, np.ndarray] | None:
-    """The first configuration of q_path (K, 6) at which a capsule comes within
-    clearance_m of a point: (sample index, capsule name, the point), or None. A KD-tree of
-    the points gives the candidates near spheres strung along each capsule (spacing at most
-    its radius); the exact capsule distance decides."""
-    points = np.asarray(points_base, dtype=float).reshape(-1, 3)
-    if len(points) == 0:
-        return None
-    tree = cKDTree(points)
-    for k, q in enumerate(np.asarray(q_path, dtype=float)):
-        p0, p1, r = model.capsule_arrays(q)
-        lengths = np.linalg.norm(p1 - p0, axis=1)
-        counts = np.maximum(2, np.ceil(lengths / np.maximum(r, 1e-3)).astype(int) + 1)
-        centres = np.vstack([p0[i] + np.linspace(0.0, 1.0, n)[:, None] * (p1[i] - p0[i])
-                             for i, n in enumerate(counts)])
-        step = np.repeat(lengths / (counts - 1), counts)
-        reach = np.repeat(r, counts) + clearance_m + 0.5 * step
-        near = tree.query_ball_point(centres, reach)
-        candidates = np.unique(np.fromiter((j for js in near for j in js), dtype=np.int64))
-        if len(candidates) == 0:
-            continue
-        dist = capsule_point_distances(p0, p1, r, points[candidates])
-        hit = np.argwhere(dist < clearance_m)
-        if len(hit):
-            i, j = hit[np.argmin(dist[hit[:, 0], hit[:, 1]])]
-            return k, model.capsule_names[i], points[candidates[j]]
-    return None
+    """SceneObstacles(points_base).first_hit(...) for one path."""
+    return SceneObstacles(points_base).first_hit(model, q_path, clearance_m)

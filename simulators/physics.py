@@ -828,11 +828,7 @@ class MujocoPhysics:
         if held is None:
             return None
         bodies = [self._by_id[o] for o in sorted(group | {held})]
-        waited = rest = 0.0
-        while waited < RELEASE_MAX_S and rest < SETTLE_REST_S:
-            sim.advance(RELEASE_CHUNK_S)
-            waited += RELEASE_CHUNK_S
-            rest = rest + RELEASE_CHUNK_S if all(self._at_rest(b) for b in bodies) else 0.0
+        self._advance_until_rest(sim, lambda: all(self._at_rest(b) for b in bodies), RELEASE_MAX_S)
         self._check_placed()
         self._update_table_flags()
         b = self._by_id[held]
@@ -853,12 +849,19 @@ class MujocoPhysics:
         for SETTLE_REST_S, at most max_s, so that an object still rolling in the bin when
         the cell finished counts once it rests there (MuJoCo, System I scenario 4 seed 0
         with a 280 mm bin: the long can). Returns the seconds it took."""
+        waited = self._advance_until_rest(sim, self.all_at_rest, max_s)
+        self._check_placed()
+        return waited
+
+    @staticmethod
+    def _advance_until_rest(sim: SimContext, at_rest: Callable[[], bool], max_s: float) -> float:
+        """sim.advance in RELEASE_CHUNK_S steps until at_rest() held for SETTLE_REST_S, at
+        most max_s; the simulated seconds it took."""
         waited = rest = 0.0
         while waited < max_s and rest < SETTLE_REST_S:
             sim.advance(RELEASE_CHUNK_S)
             waited += RELEASE_CHUNK_S
-            rest = rest + RELEASE_CHUNK_S if self.all_at_rest() else 0.0
-        self._check_placed()
+            rest = rest + RELEASE_CHUNK_S if at_rest() else 0.0
         return waited
 
     # ------------------------------------------------------------ report
