@@ -28,8 +28,8 @@ pick_area:  # where perception looks for objects (base frame); keeps the bin and
 place:  # TCP position where a grasped object is released, and the bin it drops into
   xyz: [0.25, -0.42, 0.18]
   yaw_rad: 0.0
-  bin_min: [0.145, -0.525, -0.05]  # the bin's inside (220 mm outside, 5 mm walls)
-  bin_max: [0.355, -0.315, 0.30]
+  bin_min: [0.115, -0.555, -0.05]  # the bin's inside (280 mm outside, 5 mm walls)
+  bin_max: [0.385, -0.285, 0.30]
 perception:
   method: cdrgp  # SSGC-Seg + PointGroup geo-clustering split at contacts + ScoreNet‡ (README: Perception)
   checkpoint: ../models/boxes/policy.pt  # trained on AiNSTEC boxes only (models/boxes/MODEL_CARD.md)

@@ -29,8 +29,11 @@ every candidate's frame together):
                         wall's upper part, no centring
     `depth_bounds`      the lowest fingertip height each region allows: both pads' columns
                         swept from above (anything, the target too), the palm's swept
-                        footprint, other objects between the jaws, the table; the deepest
-                        allowed height is taken
+                        footprint, other objects between the jaws, the table
+    `mid_height_tips`   the preferred depth: the pads' middle at the target's mid-height,
+                        or as near it as the bounds allow; pad overlaps 1, ..., 1/k of
+                        the pad below the top only where no such candidate is feasible
+                        (`prefer_mid_height`)
     `hidden_support`    a target that does not visibly reach the table is held above its
                         lowest seen points
     `slab_contacts`     the target's points between the pads at that depth: width across
@@ -202,6 +205,7 @@ class GraspSet:
     reason: np.ndarray  # (C,) FEASIBLE or the first check it fails
     quality: np.ndarray  # (C,) in [0, 1], meaningful where feasible
     preshape: np.ndarray  # (C,) a rim grasp's jaw opening while descending (NaN: fully open)
+    mid_height: np.ndarray  # (C,) bool: the depth candidate of `mid_height_tips`
 
     def __len__(self) -> int:
         return len(self.yaw)
@@ -444,6 +448,21 @@ def depth_bounds(du: np.ndarray, dv: np.ndarray, z_desc: np.ndarray, labels: np.
                  @ n[:2]) / n[2] for su in (-1, 1) for sv in (-1, 1)]
     bounds[:, 3], blockers[:, 3] = np.max(corner_z, axis=0) + c, -2
     return bounds, blockers
+
+
+def mid_height_tips(top_z: np.ndarray, xy: np.ndarray, table: TablePlane,
+                    gripper: GripperGeometry) -> np.ndarray:
+    """Fingertip heights that put the pads' middle at the target's mid-height (halfway
+    from the table below `xy` to the target's top `top_z` there): as near the centre of
+    mass of an upright object as the depth bounds then allow. A tall object held by its
+    top swings about the jaws and slides out as the arm accelerates (MuJoCo, System I
+    scenario 3 seed 81: a bottle pinched by its neck fell out on the way to the bin at
+    full and at half the carry's acceleration; held by its body it stayed). `_judge`
+    tries these first and the pad overlaps only where none of them is feasible (an
+    outward-flaring bowl wall is not antipodal low down)."""
+    n = table.normal
+    z_table = (table.offset_m - xy @ n[:2]) / n[2]
+    return 0.5 * (top_z + z_table) - 0.5 * gripper.finger_depth_m
 
 
 def hidden_support(p_t: np.ndarray, table: TablePlane, min_gap_m: float,
@@ -709,8 +728,12 @@ def _judge(loc: _Local, j: np.ndarray, pos: np.ndarray, offset: np.ndarray, inst
     fractions = np.linspace(1.0, 1.0 / P.grasp_depth_steps, P.grasp_depth_steps)
     if rim:
         fractions = RIM_DEPTH_SHARE * fractions
+    else:  # `mid_height` first: a full pad overlap or deeper (fraction 1, lowered below)
+        fractions = np.concatenate([[1.0], fractions])
     rows = np.repeat(np.arange(len(yaw)), len(fractions))
     preferred = top[rows] - g.clearance_m - np.tile(fractions, len(yaw)) * g.finger_depth_m
+    mid = np.zeros(len(rows), dtype=bool) if rim else np.tile(np.arange(len(fractions)) == 0, len(yaw))
+    preferred[mid] = np.minimum(preferred[mid], mid_height_tips(top, xy, table, g)[rows[mid]])
     tip = np.maximum(lower[rows], preferred)
     binding = np.where(lower[rows] >= preferred, np.argmax(bounds, axis=1)[rows], -1)
     # Shallower overlaps that the bounds push to the same tips are the same candidate.
@@ -719,7 +742,7 @@ def _judge(loc: _Local, j: np.ndarray, pos: np.ndarray, offset: np.ndarray, inst
         tips = tip.reshape(len(yaw), len(fractions))
         same = np.isclose(tips[:, 1:], tips[:, :-1], atol=1e-4)
         keep[np.concatenate([np.zeros((len(yaw), 1), bool), same], axis=1).ravel()] = False
-    rows, tip, binding = rows[keep], tip[keep], binding[keep]
+    rows, tip, binding, mid = rows[keep], tip[keep], binding[keep], mid[keep]
     blocker = np.where(binding >= 0, blockers[rows, np.maximum(binding, 0)], -2)
     n = len(rows)
     contact = np.where(np.isfinite(top[rows]), np.clip(top[rows] - tip, 0.0, g.finger_depth_m), 0.0)
@@ -767,12 +790,24 @@ def _judge(loc: _Local, j: np.ndarray, pos: np.ndarray, offset: np.ndarray, inst
                                       width[f], g, P)
     return GraspSet(instance_id, yaw[rows], loc.eq4[j[rows]], offset[rows], xy[rows], tip,
                     top[rows], binding, blocker, width, contact, angles, clearance, reason,
-                    quality, np.full(n, preshape_m if rim else np.nan))
+                    quality, np.full(n, preshape_m if rim else np.nan), mid)
 
 
 def _concat(a: GraspSet, b: GraspSet) -> GraspSet:
     return GraspSet(a.instance_id, *(np.concatenate([getattr(a, k), getattr(b, k)])
                                      for k in list(GraspSet.__dataclass_fields__)[1:]))
+
+
+def _rows(a: GraspSet, k: np.ndarray) -> GraspSet:
+    return GraspSet(a.instance_id, *(getattr(a, f)[k] for f in list(GraspSet.__dataclass_fields__)[1:]))
+
+
+def prefer_mid_height(grasps: GraspSet) -> GraspSet:
+    """The pad overlaps are fallbacks: where any mid-height candidate of the instance is
+    feasible, the others are left out (`mid_height_tips`)."""
+    if not np.any(grasps.feasible & grasps.mid_height):
+        return grasps
+    return _rows(grasps, np.flatnonzero(grasps.mid_height))
 
 
 def plan_instance(scene: SceneCloud, obstacles: np.ndarray, inst: Instance, table: TablePlane,
@@ -817,6 +852,7 @@ def plan_instance(scene: SceneCloud, obstacles: np.ndarray, inst: Instance, tabl
     if np.any(retry):
         grasps = _concat(grasps, _judge(loc, j[retry], pos[retry], offset[retry],
                                         inst.instance_id, table, g, P, failed))
+    grasps = prefer_mid_height(grasps)
     if not len(widths) or np.any(grasps.feasible):
         return grasps
     loc, (j, pos, offset, _, preshape) = _local(q, lab, is_t, centre, table, g, P, rim=True)
@@ -921,7 +957,8 @@ def candidate_of(grasps: GraspSet, i: int, inst: Instance, gripper: GripperGeome
         "clearance_m": round(float(grasps.clearance[i]), 4),
         "offset_m": [round(float(v), 4) for v in grasps.offset[i]],
         "tip_z_m": round(float(grasps.tip_z[i]), 4),
-        "depth_set_by": BOUND_NAMES[grasps.bound[i]] if grasps.bound[i] >= 0 else "pad overlap",
+        "depth_set_by": (BOUND_NAMES[grasps.bound[i]] if grasps.bound[i] >= 0 else
+                         "mid-height" if grasps.mid_height[i] else "pad overlap"),
         "yaw_family": "eq4" if grasps.eq4[i] else f"grid {params.grasp_yaw_step_deg:g} deg",
         "grasp": "rim" if grasps.rim[i] else "straddle",
         "feasible_candidates": int(np.count_nonzero(grasps.feasible)),

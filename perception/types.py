@@ -156,7 +156,7 @@ class PerceptionParams:
     grasp_offset_step_m: float = 0.003  # jaws' centre offsets, along and across the jaws
     grasp_along_steps: int = 2  # offsets −k..k steps along the jaws (within half a pad)
     grasp_across_steps: int = 1  # ... and across them
-    grasp_depth_steps: int = 2  # pad overlaps 1, ..., 1/k of the pad (when nothing is lower)
+    grasp_depth_steps: int = 2  # fallback pad overlaps 1, ..., 1/k of the pad (mid_height_tips)
     grasp_min_contact_m: float = 0.008  # the pads must reach this far down the target
     grasp_width_margin_m: float = 0.01  # room the opening leaves around the width (grasp_pose's)
     grasp_table_band_m: float = 0.004  # points this close to the table are the table

@@ -52,7 +52,7 @@ TILT_RANGE_RAD = (math.radians(0.2), math.radians(0.8))
 FIXTURE_XY_M = (0.80, 0.30)  # a post beyond the workspace box's max x (0.75), in both views
 FIXTURE_SIZE_M = (0.06, 0.06, 0.25)
 BIN_XY_M = (0.25, -0.42)  # under the place pose, inside the configs' bin box
-BIN_HALF_SIZE_M, BIN_HEIGHT_M, BIN_WALL_M = 0.11, 0.06, 0.005
+BIN_HALF_SIZE_M, BIN_HEIGHT_M, BIN_WALL_M = 0.14, 0.08, 0.005
 
 SEEN_GAP_M = 0.046  # > 0.045: room for an 8 mm finger plus clearance between blocks
 UNSEEN_GAP_M = 0.03  # between objects standing on the table in scenarios 2–5

@@ -242,7 +242,38 @@ def test_an_object_that_does_not_visibly_reach_the_table_is_held_above_its_lowes
     assert 0.03 - pad / 2 - 1e-9 <= best.checks["tip_z_m"] < 0.03 - pad / 4
     scene, (t,) = scene_of(box(0.06, 0.06, 0.055))
     checks = plan(scene, [t]).choices[0].checks
-    assert checks["depth_set_by"] == "pad overlap" and checks["tip_z_m"] < 0.015
+    assert checks["depth_set_by"] == "mid-height" and checks["tip_z_m"] < 0.015
+
+
+def test_a_tall_object_is_held_near_its_middle_not_by_its_top():
+    """A bottle-like target (a 60 mm body 110 mm tall under a 26 mm neck to 170 mm): the
+    pads go as deep as the palm over its top allows, not one pad below the top (its neck:
+    MuJoCo drops a bottle held there on the way to the bin)."""
+    bottle = np.concatenate([box(0.06, 0.06, 0.11), box(0.026, 0.026, 0.06, z0=0.11)])
+    scene, (t,) = scene_of(bottle)
+    checks = plan(scene, [t]).choices[0].checks
+    palm_floor = 0.17 + GRIPPER.clearance_m - GRIPPER.finger_length_m
+    assert checks["depth_set_by"] == "palm"
+    assert palm_floor - 1e-9 <= checks["tip_z_m"] < 0.17 - GRIPPER.finger_depth_m - 0.01
+
+
+def test_the_pad_overlaps_are_the_fallback_where_no_mid_height_grasp_is_feasible():
+    """A 30 mm post 60 mm tall on a round 88 mm base 20 mm tall (one instance): pads at
+    the mid-height would close on the base, wider than the opening allows (95 mm less
+    the 10 mm margin) at every yaw, so the grasp takes one pad overlap below the top."""
+    r = np.sqrt(np.random.default_rng(0).uniform(0, 1, 1200)) * 0.044
+    a = np.random.default_rng(1).uniform(-np.pi, np.pi, 1200)
+    ring = np.linspace(-np.pi, np.pi, 56, endpoint=False)
+    base = np.concatenate([np.column_stack([r * np.cos(a), r * np.sin(a), np.full(1200, 0.02)])]
+                          + [np.column_stack([0.044 * np.cos(ring), 0.044 * np.sin(ring),
+                                              np.full(56, z)]) for z in (0.005, 0.01, 0.015)])
+    stepped = np.concatenate([base, box(0.03, 0.03, 0.06, z0=0.02)])
+    scene, (t,) = scene_of(stepped)
+    result = plan(scene, [t])
+    best = result.choices[0]
+    assert best.checks["depth_set_by"] == "pad overlap"
+    assert best.width_m == pytest.approx(0.03, abs=0.006)
+    assert "too wide for the opening" in result.plans[0].families
 
 
 def test_width_beyond_the_opening_is_refused():

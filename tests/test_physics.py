@@ -17,7 +17,7 @@ from simulators.context import SimContext
 from simulators.gripper_twin import SimGripper
 from simulators.physics import (MATERIALS, MujocoPhysics, convex_parts, is_convex,
                                 mass_properties, mesh_key, SHIPPED_PARTS_DIR)
-from simulators.scenarios import make_world
+from simulators.scenarios import BIN_HALF_SIZE_M, make_world
 from simulators.shapes import SHAPE_BUILDERS, make_shape
 from simulators.world import SimObject, World
 
@@ -250,7 +250,7 @@ def test_an_object_that_bounces_out_of_the_bin_is_on_the_table_again(cfg2):
         cell.sim.advance(0.05)
         seen.append((abs(ball.T_base_obj[0, 3] - x) < 0.1, ball.on_table, world.version))
     centre = ball.T_base_obj[:3, 3]
-    assert centre[0] > x + 0.11 and centre[2] > world.table_height_at(*centre[:2]) - 0.01
+    assert centre[0] > x + BIN_HALF_SIZE_M and centre[2] > world.table_height_at(*centre[:2]) - 0.01
     assert any(over and not on for over, on, _ in seen)  # in the air over the bin: not on the table
     assert ball.on_table and cell.sim.objects_placed == 0  # out on the table: the camera renders it
     assert seen[-1][2] > seen[0][2]
