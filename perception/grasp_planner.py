@@ -99,6 +99,8 @@ from dataclasses import dataclass, field, replace
 from typing import Iterable, Sequence
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from perception.errors import InvalidInput
@@ -827,7 +829,8 @@ def plan_instance(scene: SceneCloud, obstacles: np.ndarray, inst: Instance, tabl
     straddling candidate is feasible (an object too wide for the opening)."""
     g, P = gripper, params
     p_obs = scene.p_base[obstacles]
-    labels_all = join_loose(p_obs, scene.label[obstacles], inst.instance_id, P.grasp_join_radius_m)
+    labels_all = join_loose(p_obs, scene.label[obstacles], inst.instance_id,
+                            P.grasp_join_radius_m, g.opening_m)
     own = labels_all == inst.instance_id
     if not np.any(own):
         return None
@@ -863,28 +866,44 @@ def plan_instance(scene: SceneCloud, obstacles: np.ndarray, inst: Instance, tabl
     return grasps
 
 
-def join_loose(p: np.ndarray, label: np.ndarray, target: int, radius_m: float) -> np.ndarray:
-    """`label` with the unassigned points (−1) within `radius_m` of the target's points,
-    and nearer to them than to any other instance's, relabelled as the target: the
-    voxels inside or along an object that its proposal missed (mask edges, a side face
-    split off as a fragment below N_θ) would otherwise block every grasp of it as
-    "unassigned points between the jaws"."""
+def join_loose(p: np.ndarray, label: np.ndarray, target: int, radius_m: float,
+               reach_m: float) -> np.ndarray:
+    """`label` with the target's loose points relabelled as the target: unassigned points
+    (−1) within `radius_m` of the target's points and nearer to them than to any other
+    instance's, and every unassigned point chained to those (each within `radius_m` of the
+    next, within `reach_m` of the target's box) unless that chain also touches another
+    instance. The voxels inside or along an object that its proposal missed (mask edges, a
+    side face split off as a fragment below N_θ, a part of it the network's foreground
+    left out) would otherwise block every grasp of it as "unassigned points between the
+    jaws"; a missed part that reaches farther than one radius from what was found needs
+    the chain (MuJoCo, the open model, seeds 0–4 and 80–84: 5 of 7 episodes that ended
+    with an object left for "unassigned points" clear)."""
     own = label == target
     if not np.any(own):
         return label
-    # Only points within radius_m of the target's bounding box can join it, and only
-    # other instances' points within 2 radius_m can be nearer to those.
+    # Only points within reach_m of the target's bounding box can join it, and only
+    # other instances' points within reach_m + radius_m can touch those.
     lo, hi = p[own].min(axis=0), p[own].max(axis=0)
-    near = np.all((p >= lo - radius_m) & (p <= hi + radius_m), axis=1)
-    loose = np.flatnonzero(near & (label < 0))
+    loose = np.flatnonzero(np.all((p >= lo - reach_m) & (p <= hi + reach_m), axis=1) & (label < 0))
     if not len(loose):
         return label
+    margin = reach_m + radius_m
+    others = np.all((p >= lo - margin) & (p <= hi + margin), axis=1) & (label >= 0) & ~own
     d_own = cKDTree(p[own]).query(p[loose], distance_upper_bound=radius_m)[0]
-    others = np.all((p >= lo - 2 * radius_m) & (p <= hi + 2 * radius_m), axis=1) & (label >= 0) & ~own
     d_other = (cKDTree(p[others]).query(p[loose], distance_upper_bound=radius_m)[0]
                if np.any(others) else np.full(len(loose), np.inf))
+    seeds = np.isfinite(d_own) & (d_own < d_other)
+    pairs = cKDTree(p[loose]).query_pairs(radius_m, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                       shape=(len(loose), len(loose)))
+    _, comp = connected_components(graph, directed=False)
+    touches_other = np.zeros(comp.max() + 1, dtype=bool)
+    touches_other[comp[np.isfinite(d_other)]] = True
+    seeded = np.zeros(comp.max() + 1, dtype=bool)
+    seeded[comp[seeds]] = True
+    joins = seeds | (seeded[comp] & ~touches_other[comp])
     out = label.copy()
-    out[loose[np.isfinite(d_own) & (d_own < d_other)]] = target
+    out[loose[joins]] = target
     return out
 
 

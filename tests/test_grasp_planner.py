@@ -152,6 +152,24 @@ def test_unassigned_points_in_and_along_the_target_are_its_own():
     assert result.choices and result.choices[0].instance_id == t.instance_id
 
 
+def test_a_missed_part_chained_to_the_target_is_its_own_unless_it_touches_another():
+    """A 60 mm cube 50 mm tall whose instance holds only what lies above 35 mm (the open
+    model's foreground left out its lower sides): the missed sides reach 35 mm below the
+    instance, farther than grasp_join_radius_m, and join it through the chain of their
+    voxels, so the pads go down to the cube's middle instead of stopping over "unassigned
+    points between the jaws". Touching another instance's block, the chain stays an
+    obstacle."""
+    cube = box(0.06, 0.06, 0.05)
+    found = cube[:, 2] >= 0.035
+    scene, (t,) = scene_of(cube[found], unassigned=cube[~found])
+    best = plan(scene, [t]).choices[0]
+    assert best.checks["tip_z_m"] < 0.02 and best.checks["depth_set_by"] != "between"
+    neighbour = box(0.03, 0.03, 0.02, cx=0.03 + 0.015 + 0.004)
+    scene, (t, _) = scene_of(cube[found], neighbour, unassigned=cube[~found])
+    choices = plan(scene, [t]).choices
+    assert all(c.checks["tip_z_m"] > 0.025 for c in choices)
+
+
 # ---------------------------------------------------------------- stacks
 @pytest.mark.parametrize("support_side_m", [0.12, 0.05])
 def test_the_top_of_a_stack_is_grasped_above_its_support(support_side_m):
