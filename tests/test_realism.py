@@ -36,18 +36,20 @@ D455_MEDIUM = CameraIntrinsics(320, 180, 160.0, 160.0, 159.5, 89.5)
 AINSTEC_SMALL = CameraIntrinsics(203, 155, 218.75, 218.75, 101.4375, 77.4375)  # 1624×1240 / 8
 AINSTEC_MEDIUM = CameraIntrinsics(406, 310, 437.5, 437.5, 202.75, 154.75)  # / 4
 # sha256 of depth, colour and labels of frames rendered before the knob existed
-# ((system, scenario, seed, image) -> first 16 hex digits).
+# ((system, scenario, seed, image) -> first 16 hex digits). Both tables re-pinned when the
+# twin's bin grew to 280 mm (tree a87153c); with the old bin's two constants the old
+# digests came back, so nothing else in these frames changed.
 FRAMES_BEFORE_THE_KNOB = {
-    (2, 2, 3, D455_SMALL): "18c2a3126f154fca",
-    (2, 5, 1, D455_SMALL): "e7ca3fd5e2013d9e",
-    (1, 2, 3, AINSTEC_SMALL): "5245b5a65011bd25",
-    (1, 5, 1, AINSTEC_SMALL): "059eac6d6c6dff15",
+    (2, 2, 3, D455_SMALL): "fa69a5f7a5052ef9",
+    (2, 5, 1, D455_SMALL): "fe97f0c519fd5a67",
+    (1, 2, 3, AINSTEC_SMALL): "db337d7aa81075d9",
+    (1, 5, 1, AINSTEC_SMALL): "06c8233d1991d62e",
 }
 # The same with every effect but `library` on, rendered before `library` existed.
 ALL_BUT_LIBRARY = Realism(print=True, one_colour=True, table=True, background=True, sensor=True)
 FRAMES_BEFORE_THE_LIBRARY = {
-    (2, 3, 2, D455_SMALL): "7a97b7f736540005",
-    (1, 5, 0, AINSTEC_SMALL): "4ab9d8e531c3ee7e",
+    (2, 3, 2, D455_SMALL): "ffcd27cc1971afd1",
+    (1, 5, 0, AINSTEC_SMALL): "3cb54eb4506832cd",
 }
 
 
