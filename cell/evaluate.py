@@ -167,8 +167,9 @@ def eval_table(cameras: list[str], scenarios: list, methods: list[str], n_scenes
     """Every method on the same rendered scenes: `rows`, one per method × camera ×
     scenario (fields as `eval_segmentation`, plus `set`: the perception `overrides`, when
     given, and `realism`: which effects were on, default all), and `timing`, the rows'
-    wall-clock `ms_per_scene` in the same order. Each scene is rendered once for all methods, one task per scene (cell.fanout:
-    `workers` processes or Ray at `ray_address`). `viz`: a Rerun recording per scene."""
+    wall-clock `ms_per_scene` in the same order. Each scene is rendered once for all
+    methods, one task per scene (cell.fanout: `workers` processes or Ray at
+    `ray_address`). `viz`: a Rerun recording per scene."""
     overrides = overrides or {}
     systems = [system_of_camera(camera) for camera in cameras]
     # Checked here, before any task starts: a bad override is a ValueError of this call.

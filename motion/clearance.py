@@ -63,8 +63,3 @@ class SceneObstacles:
                 return k, model.capsule_names[i], self.points[candidates[j]]
         return None
 
-
-def first_hit(model: RobotModel, q_path: np.ndarray, points_base: np.ndarray,
-              clearance_m: float) -> tuple[int, str, np.ndarray] | None:
-    """SceneObstacles(points_base).first_hit(...) for one path."""
-    return SceneObstacles(points_base).first_hit(model, q_path, clearance_m)

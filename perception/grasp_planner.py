@@ -462,9 +462,7 @@ def mid_height_tips(top_z: np.ndarray, xy: np.ndarray, table: TablePlane,
     full and at half the carry's acceleration; held by its body it stayed). `_judge`
     tries these first and the pad overlaps only where none of them is feasible (an
     outward-flaring bowl wall is not antipodal low down)."""
-    n = table.normal
-    z_table = (table.offset_m - xy @ n[:2]) / n[2]
-    return 0.5 * (top_z + z_table) - 0.5 * gripper.finger_depth_m
+    return 0.5 * (top_z + table.z_at(xy[:, 0], xy[:, 1])) - 0.5 * gripper.finger_depth_m
 
 
 def hidden_support(p_t: np.ndarray, table: TablePlane, min_gap_m: float,
@@ -734,7 +732,7 @@ def _judge(loc: _Local, j: np.ndarray, pos: np.ndarray, offset: np.ndarray, inst
         fractions = np.concatenate([[1.0], fractions])
     rows = np.repeat(np.arange(len(yaw)), len(fractions))
     preferred = top[rows] - g.clearance_m - np.tile(fractions, len(yaw)) * g.finger_depth_m
-    mid = np.zeros(len(rows), dtype=bool) if rim else np.tile(np.arange(len(fractions)) == 0, len(yaw))
+    mid = np.tile(np.arange(len(fractions)) == 0, len(yaw)) & (not rim)
     preferred[mid] = np.minimum(preferred[mid], mid_height_tips(top, xy, table, g)[rows[mid]])
     tip = np.maximum(lower[rows], preferred)
     binding = np.where(lower[rows] >= preferred, np.argmax(bounds, axis=1)[rows], -1)
@@ -801,7 +799,8 @@ def _concat(a: GraspSet, b: GraspSet) -> GraspSet:
 
 
 def _rows(a: GraspSet, k: np.ndarray) -> GraspSet:
-    return GraspSet(a.instance_id, *(getattr(a, f)[k] for f in list(GraspSet.__dataclass_fields__)[1:]))
+    return GraspSet(a.instance_id, *(getattr(a, f)[k]
+                                     for f in list(GraspSet.__dataclass_fields__)[1:]))
 
 
 def prefer_mid_height(grasps: GraspSet) -> GraspSet:
@@ -884,7 +883,8 @@ def join_loose(p: np.ndarray, label: np.ndarray, target: int, radius_m: float,
     # Only points within reach_m of the target's bounding box can join it, and only
     # other instances' points within reach_m + radius_m can touch those.
     lo, hi = p[own].min(axis=0), p[own].max(axis=0)
-    loose = np.flatnonzero(np.all((p >= lo - reach_m) & (p <= hi + reach_m), axis=1) & (label < 0))
+    near = np.all((p >= lo - reach_m) & (p <= hi + reach_m), axis=1)
+    loose = np.flatnonzero(near & (label < 0))
     if not len(loose):
         return label
     margin = reach_m + radius_m

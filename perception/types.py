@@ -42,10 +42,11 @@ class TablePlane:
         """Signed distance of (N, 3) points from the plane, metres, positive above."""
         return np.asarray(p_base, dtype=float) @ self.normal - self.offset_m
 
-    def z_at(self, x_m: float, y_m: float) -> float:
-        """z of the table top below (x, y)."""
+    def z_at(self, x_m, y_m):
+        """z of the table top below (x, y): a float, or an array for arrays of x and y."""
         n = self.normal
-        return float((self.offset_m - n[0] * x_m - n[1] * y_m) / n[2])
+        z = (self.offset_m - n[0] * np.asarray(x_m) - n[1] * np.asarray(y_m)) / n[2]
+        return float(z) if np.ndim(z) == 0 else z
 
 
 @dataclass

@@ -14,7 +14,7 @@ import pytest
 from cell.config import load_system, with_cell
 from cell.runner import RunOptions, run_cell
 from cell.wiring import build_devices
-from motion.clearance import capsule_point_distances, first_hit
+from motion.clearance import SceneObstacles, capsule_point_distances
 from motion.ik import solve_ik
 from motion.trajectory import plan_joint_move
 
@@ -42,17 +42,17 @@ def test_a_point_on_the_path_is_hit_where_the_gripper_first_reaches_it(model):
     k_mid = len(move.q_rad) // 2
     p0, p1, _ = model.capsule_arrays(move.q_rad[k_mid])
     on_finger = 0.5 * (p0[-1] + p1[-1])  # the middle of a finger, half-way along the path
-    hit = first_hit(model, move.q_rad, on_finger[None, :], clearance_m=0.01)
+    hit = SceneObstacles(on_finger[None, :]).first_hit(model, move.q_rad, clearance_m=0.01)
     assert hit is not None
     k, link, point = hit
     assert k <= k_mid and link.startswith("gripper") and np.allclose(point, on_finger)
     # Between the open fingers, at the TCP itself, there is room.
     tcp_end = model.fk(move.q_rad[-1])[:3, 3]
-    assert first_hit(model, move.q_rad[-1:], tcp_end[None, :], clearance_m=0.01) is None
+    assert SceneObstacles(tcp_end[None, :]).first_hit(model, move.q_rad[-1:], clearance_m=0.01) is None
     # The same path past a point 10 cm below its end, and no points at all: clear.
     below_end = model.fk(move.q_rad[-1])[:3, 3] - [0.0, 0.0, 0.10]
-    assert first_hit(model, move.q_rad, below_end[None, :], clearance_m=0.01) is None
-    assert first_hit(model, move.q_rad, np.zeros((0, 3)), clearance_m=0.01) is None
+    assert SceneObstacles(below_end[None, :]).first_hit(model, move.q_rad, clearance_m=0.01) is None
+    assert SceneObstacles(np.zeros((0, 3))).first_hit(model, move.q_rad, clearance_m=0.01) is None
 
 
 @pytest.mark.integration
