@@ -25,8 +25,9 @@ every candidate's frame together):
                         opening): jaws pre-shaped to a wall slab plus two clearances, the
                         outer pad just outside either end of the extent, the inner one in
                         the hollow (on a solid object it is refused as "pads hit the
-                        target"); the checks below with that opening, the pads on the
-                        wall's upper part, no centring
+                        target"; the target must show beyond it, `enclosed_inner_pad`);
+                        the checks below with that opening, the pads on the wall's upper
+                        part, no centring
     `depth_bounds`      the lowest fingertip height each region allows: both pads' columns
                         swept from above (anything, the target too), the palm's swept
                         footprint, other objects between the jaws, the table
@@ -110,9 +111,10 @@ from perception.types import (GRASP_SELECTIONS, GraspCandidate, Instance, Percep
 
 # Why a candidate is refused (FEASIBLE: it is not). `_judge` reports the first that
 # applies in the order: tried before, the depth bounds (pads, palm, between, table,
-# hidden support), too wide, too narrow, one-sided, off-centre, not antipodal.
+# hidden support), too wide, too narrow, one-sided, not a hollow (rim grasps),
+# off-centre, not antipodal.
 FEASIBLE, EXCLUDED, PADS, PALM, BETWEEN, TABLE, TOO_WIDE, TOO_NARROW, ONE_SIDED, \
-    NOT_ANTIPODAL, OFF_CENTRE, HIDDEN = range(12)
+    NOT_ANTIPODAL, OFF_CENTRE, HIDDEN, NOT_HOLLOW = range(13)
 # Lower bounds on the fingertips' height: `depth_bounds`' columns, then `hidden_support`.
 BOUND_NAMES = ("pads", "palm", "between", "table", "hidden support")
 # A side's contact band: points this close (across the jaws) to the side's extreme.
@@ -397,6 +399,22 @@ def rim_candidates(u_t: np.ndarray, v_t: np.ndarray, gripper: GripperGeometry,
 
 
 # ---------------------------------------------------------------- checks
+def enclosed_inner_pad(du_t: np.ndarray, dv_t: np.ndarray, across_m: np.ndarray,
+                       gripper: GripperGeometry, stray: int) -> np.ndarray:
+    """Rim grasps (C,): the target shows beyond the inner pad, across the jaws' line (a
+    bowl's or ring's far wall), so the inner pad goes down into a hollow the target
+    encloses. `across_m` (C,): the jaws' offset from the extent middle (its sign says
+    which end's wall is pinched, so which pad is the inner one). Effect: of a block half
+    hidden under another, a 2 mm sliver was pinched, the inner pad beside it where the
+    rest of the block was hidden (MuJoCo, System II scenario 5 seed 161: a blocked
+    descent and a slip while lifting, then a straddling grasp of the top block; with
+    the check the top block is picked first)."""
+    g = gripper
+    beyond = ((du_t * np.sign(across_m)[:, None] < -(0.5 * g.opening_m + g.finger_thickness_m))
+              & (np.abs(dv_t) <= 0.5 * g.finger_width_m))
+    return beyond.sum(axis=1) > stray
+
+
 def _kth_highest(z_desc: np.ndarray, labels: np.ndarray, mask: np.ndarray,
                  k: int) -> tuple[np.ndarray, np.ndarray]:
     """Per row of `mask` (C, M) over points sorted by z descending along each row (`z_desc`,
@@ -768,7 +786,9 @@ def _judge(loc: _Local, j: np.ndarray, pos: np.ndarray, offset: np.ndarray, inst
     # A rim grasp closes on a wall, which may be thinner than the contact band (a cup's
     # 4 mm): its two faces are the two sides.
     one_sided = (sides == 0) | ((hi - lo <= band) & (not rim))
-    for code, bad in ((OFF_CENTRE, ~centred), (ONE_SIDED, one_sided),
+    hollow = enclosed_inner_pad(du_t[rows[a]], dv_t[rows[a]], offset[rows[a], 0], g,
+                                P.grasp_stray_points) if rim else np.ones(len(a), dtype=bool)
+    for code, bad in ((OFF_CENTRE, ~centred), (NOT_HOLLOW, ~hollow), (ONE_SIDED, one_sided),
                       (TOO_NARROW, w_a < g.min_width_m),
                       (TOO_WIDE, w_a > g.opening_m - P.grasp_width_margin_m)):
         reason[a[bad]] = code  # lowest priority first: later ones overwrite
@@ -926,6 +946,7 @@ def reason_text(grasps: GraspSet, i: int) -> str:
         TOO_WIDE: "too wide for the opening",
         TOO_NARROW: "narrower than the gripper's min width",
         ONE_SIDED: "the target is not on both sides of the jaws",
+        NOT_HOLLOW: "no wall of the target beyond the inner pad (not a hollow)",
         NOT_ANTIPODAL: "contact normals not antipodal (outside the friction cone)",
         OFF_CENTRE: "jaws off the object's centre",
     }.get(code, "feasible")

@@ -376,6 +376,28 @@ def test_a_solid_object_too_wide_for_the_opening_gets_no_rim_grasp():
     assert "rim grasp: pads hit the target itself (too wide there)" in result.plans[0].families
 
 
+def test_a_rim_grasp_needs_the_target_beyond_its_inner_pad():
+    """Half of the 100 mm bowl's wall seen (x < 0), its floor and other half not (a taller
+    block stands there): a pinch closing along x would put the inner pad into space the
+    target does not enclose, and is refused ("not a hollow"); pinches closing along y
+    have the wall's other end beyond the inner pad and stay feasible."""
+    from dataclasses import replace
+
+    from perception.grasp_planner import NOT_HOLLOW
+
+    bowl = cup(0.05, 0.04, 0.004, 0.004)
+    half = bowl[(bowl[:, 0] < 0.0) & (bowl[:, 2] > 0.006)]
+    scene, (t, _) = scene_of(half, box(0.05, 0.1, 0.06, cx=0.03))
+    result = plan_grasps(scene, [t], TABLE, replace(GRIPPER, preshape=True), PARAMS)
+    grasps = result.plans[0].grasps
+    along_x = grasps.rim & (np.abs(np.cos(grasps.yaw)) > math.cos(math.radians(20)))
+    assert np.any(along_x & (grasps.reason == NOT_HOLLOW))
+    assert not np.any(along_x & grasps.feasible)
+    assert all(abs(math.sin(c.yaw_rad)) > math.sin(math.radians(60)) for c in result.choices)
+    assert ("rim grasp: no wall of the target beyond the inner pad (not a hollow)"
+            in result.plans[0].families)
+
+
 def test_rim_grasps_are_judged_only_where_no_straddling_grasp_is_feasible():
     from dataclasses import replace
 
