@@ -33,7 +33,7 @@ import numpy as np
 
 from cell.config import SystemConfig
 from cell.machine import ACTIVE, PAUSABLE, State, attach_machine
-from cell.place import place_pose, tool_down_pose
+from cell.place import carry_over_z, depart_rise_m, may_hold_unseen, place_pose, tool_down_pose
 from cell.prefetch import Prefetch, Prefetched
 from cell.wiring import Devices, T_base_cam_of, gripper_geometry_of, pick_area_of
 from hal.base import ArmState, Frame
@@ -737,8 +737,12 @@ class CellController:
                                   "checks": grasp.checks}
                 self._note_refused(refused)
                 pts = self.cloud.p_base[next(i for i in ranked if i.instance_id == inst_id).point_idx]
-                self.held_radius_m = HELD_MARGIN_M + float(np.max(np.linalg.norm(
-                    pts - grasp.T_base_tcp[:3, 3], axis=1), initial=0.0))
+                tcp = grasp.T_base_tcp[:3, 3]
+                reach = float(np.max(np.linalg.norm(pts - tcp, axis=1), initial=0.0))
+                table = self.detector.table_plane()
+                if may_hold_unseen(table.height_above(pts)):  # it may reach down to the table
+                    reach = max(reach, float(table.height_above(tcp[None])[0]))
+                self.held_radius_m = HELD_MARGIN_M + reach
                 self._spend(self._compute_s("planning", self.rec.planning_ms / 1e3))
                 return "selected"
         self._note_refused(refused)
@@ -860,41 +864,59 @@ class CellController:
             return "slipped"
         return "lifted"
 
-    def _place_target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """(T_place, q_place, T_release): over place.xyz with the wrist turned as the held
-        object needs, and where to come down to before letting go (None: let go there;
-        cell.place); place.xyz at place.yaw_rad where the arm cannot reach those."""
+    def _place_target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None,
+                                      np.ndarray | None]:
+        """(T_place, q_place, T_release, q_over): over place.xyz with the wrist turned as
+        the held object needs, where to come down to before letting go (None: let go
+        there), and the joints over place.xyz at the lift height to carry to first when
+        more than was seen may hang in the jaws (None: straight to q_place; cell.place);
+        place.xyz at place.yaw_rad where the arm cannot reach those."""
         place, q = self.cfg.system.place, self.dev.arm.get_joint_positions()
         ids = {self.grasp.instance_id, self.grasp.checks.get("pair_with")}  # a pair: both
         seen = [i.point_idx for i in self.instances if i.instance_id in ids]
         held = self.cloud.p_base[np.concatenate(seen)] if seen else np.zeros((0, 3))
         T_place, z = place_pose(held, self.grasp.T_base_tcp, place.xyz, place.yaw_rad,
-                                place.bin_min, place.bin_max, place.rim_z_m)
+                                place.bin_min, place.bin_max, place.rim_z_m,
+                                spot_index=self.objects_picked)
         T_release = None
         if z < T_place[2, 3]:
             T_release = T_place.copy()
             T_release[2, 3] = z
-        safe = all(self.dev.safety.check_pose(T) is None for T in (T_place, T_release) if T is not None)
+        over_z = carry_over_z(self.detector.table_plane().height_above(held),
+                              float(self.dev.arm.get_tcp_pose()[2, 3]), float(T_place[2, 3]))
+        T_over = None
+        if over_z is not None:
+            if self.rec is not None and self.rec.grasp is not None:
+                self.rec.grasp["carry_over_z_m"] = round(over_z, 4)
+            T_over = T_place.copy()
+            T_over[2, 3] = over_z
+        safe = all(self.dev.safety.check_pose(T) is None
+                   for T in (T_place, T_release, T_over) if T is not None)
         if safe:
             try:
-                return T_place, self._ik(T_place, q), T_release
+                q_over = None if T_over is None else self._ik(T_over, q)
+                return T_place, self._ik(T_place, q if q_over is None else q_over), T_release, q_over
             except MotionError as exc:
                 log.info("letting go at place.xyz: the turned wrist is out of reach (%s)", exc)
         plain = tool_down_pose(np.asarray(place.xyz, dtype=float), place.yaw_rad)
-        return plain, self._ik(plain, q), None
+        return plain, self._ik(plain, q), None, None
 
     def _place(self) -> str:
-        T_place, q_place, T_release = self._place_target()
-        carry = self._joint_move(q_place, "to_place")
+        T_place, q_place, T_release, q_over = self._place_target()
+        carry = self._joint_move(q_place if q_over is None else q_over, "to_place")
         self._start_prefetch(carry, self.held_radius_m)
         self._execute([carry])
+        if q_over is not None and self.dev.gripper.width_m() >= self.cfg.gripper.min_width_m:
+            self._execute([self._linear_move(q_over, T_place, "down_to_place")])
         lost = self.dev.gripper.width_m() < self.cfg.gripper.min_width_m
         if T_release is not None and not lost:
-            self._execute([self._linear_move(q_place, T_release, "into_bin")])
+            self._execute([self._linear_move(self.dev.arm.get_joint_positions(), T_release,
+                                             "into_bin")])
         self.dev.gripper.open(timeout_s=5.0)
         self.holding = False
-        if T_release is not None and not lost:  # back up before anything moves sideways
-            self._execute([self._linear_move(self.dev.arm.get_joint_positions(), T_place, "out_of_bin")])
+        if not lost:  # back up before anything moves sideways
+            self._execute([self._linear_move(self.dev.arm.get_joint_positions(),
+                                             self._depart_pose(T_place), "out_of_bin")])
         if lost:  # the jaws closed on the way: the object fell out during the carry
             reason = getattr(self.dev.gripper, "last_reason", "") or "the object fell out of the jaws"
             self.rec.outcome, self.rec.reason = "dropped", f"on the way to the bin: {reason}"
@@ -902,6 +924,16 @@ class CellController:
         self.objects_picked += 1
         self.rec.outcome = "placed"
         return "placed"
+
+    def _depart_pose(self, T_place: np.ndarray) -> np.ndarray:
+        """Straight up from where the jaws opened, at least to T_place, until the
+        fingertips clear what was let go (cell.place.depart_rise_m), within the workspace."""
+        T = self.dev.arm.get_tcp_pose().copy()
+        g = self.cfg.gripper
+        rise = depart_rise_m(self.grasp.top_z_m - self.grasp.T_base_tcp[2, 3], g.finger_depth_m,
+                             g.collision_clearance_m)
+        T[2, 3] = min(max(T[2, 3] + rise, T_place[2, 3]), self.cfg.system.workspace.max[2])
+        return T
 
     def _retreat(self) -> str:
         T_now = self.dev.arm.get_tcp_pose()

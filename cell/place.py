@@ -3,6 +3,17 @@
 From the held object's points as seen before the grasp (so in the gripper's frame, as it
 hangs in the jaws) and the bin's inner box (`place.bin_min` / `bin_max`):
 
+    `drop spots`  the k-th object placed goes over place.xyz + DROP_SPOTS_M[k mod 5]
+                  (the middle, then 35 mm off it along either diagonal), or over the
+                  middle where the object would come within SPOT_WALL_MARGIN_M of a wall
+                  there: no tower grows under one spot. MuJoCo, 280 mm bin: with one
+                  spot, objects let go onto the pile (a mug on a soap bar, a can and a
+                  box) stayed on it between the fingers or bounced off it (System I
+                  scenario 3 seeds 0-4 and 160-164, scenario 5 seeds 120-124 and
+                  160-164, System II scenario 3 seeds 120-124: one lost attempt each);
+                  with the spots, none. (Tried with the 220 mm bin, 4 cm off the middle,
+                  more objects bounced out over the nearer wall than it saved.)
+
     `place_yaw`   the wrist turned by 45° or 90° when the held object would come nearer
                   than MIN_WALL_MARGIN_M to the walls at place.yaw_rad: a can as long as
                   the bin is wide goes in along its diagonal (MuJoCo, System I scenario 4
@@ -16,9 +27,21 @@ hangs in the jaws) and the bin's inner box (`place.bin_min` / `bin_max`):
                   seed 2) but lost a mug and a bottle elsewhere (scenario 3, seeds 1 and 3)
                   and cost 15-18 % picks per hour: no gain beyond the bin's noise
 
-Measured and left out: drop spots taking turns 4 cm off the middle (so that no pile grows
-under one spot) let more objects bounce out over the nearer wall than it saved (MuJoCo,
-nine episodes that had lost an object: 4 of them lost one more, 1 recovered).
+    `carry_over_z` when the jaws may hold more than was seen below the grasp (the
+                  instance stops HIDDEN_HANG_M or more above the table under the TCP: a
+                  bottle's neck that perception cut from its body, the top object of a
+                  stack), the carry keeps the TCP at the lift height until over the drop spot
+                  and comes straight down there; else one joint move. Whatever was lifted
+                  stood on the table, so at the lift height it hangs at least
+                  motion.lift_height_m above it. In MuJoCo (System II scenario 3, seed
+                  122) a bottle held by its neck swung its body into the bin's wall on
+                  the descending joint move and fell out
+
+    `depart_rise_m` after the jaws open, the TCP goes straight up until the fingertips are
+                  above where the held object's top was, before anything moves sideways: an
+                  object let go onto the pile under the drop spot stays between the open
+                  fingers, and the transit dragged it over the wall (MuJoCo, System I
+                  scenarios 3 and 5, seeds 121, 160, 164: a mug on a soap bar, can and box)
 """
 
 from __future__ import annotations
@@ -28,8 +51,12 @@ import math
 import numpy as np
 
 MIN_WALL_MARGIN_M = 0.01
+HIDDEN_HANG_M = 0.01
 RIM_CLEARANCE_M = 0.03
 YAW_STEPS_RAD = (0.0, math.pi / 4, -math.pi / 4, math.pi / 2)
+_D = 0.035
+DROP_SPOTS_M = np.array([(0.0, 0.0), (_D, _D), (-_D, -_D), (_D, -_D), (-_D, _D)])  # x, y
+SPOT_WALL_MARGIN_M = 0.04  # off the middle only with this much room to every wall
 
 
 def tool_down_pose(xyz: np.ndarray, yaw_rad: float) -> np.ndarray:
@@ -71,14 +98,42 @@ def release_z(xyz_z: float, hang_m: float, rim_z_m: float | None) -> float:
 
 def place_pose(held_base: np.ndarray, T_base_grasp: np.ndarray, xyz: np.ndarray,
                yaw_rad: float, bin_min: np.ndarray, bin_max: np.ndarray,
-               rim_z_m: float | None = None) -> tuple[np.ndarray, float]:
-    """(T_base_tcp over place.xyz to carry the object to, TCP height to let it go at):
+               rim_z_m: float | None = None, spot_index: int = 0) -> tuple[np.ndarray, float]:
+    """(T_base_tcp over the bin to carry the object to, TCP height to let it go at):
     `held_base` (N, 3) the object's points seen before the grasp at T_base_grasp (empty:
-    place.xyz at place.yaw_rad, let go there)."""
+    place.xyz at place.yaw_rad, let go there); `spot_index`: how many objects were placed
+    before (the drop spot takes turns)."""
     xyz = np.asarray(xyz, dtype=float)
     if len(held_base) == 0:
         return tool_down_pose(xyz, yaw_rad), float(xyz[2])
     T_tcp_base = np.linalg.inv(T_base_grasp)
     held_tcp = held_base @ T_tcp_base[:3, :3].T + T_tcp_base[:3, 3]  # tool z points down
-    yaw, _ = place_yaw(held_tcp, xyz, yaw_rad, np.asarray(bin_min, float), np.asarray(bin_max, float))
-    return tool_down_pose(xyz, yaw), release_z(float(xyz[2]), float(held_tcp[:, 2].max()), rim_z_m)
+    lo, hi = np.asarray(bin_min, float), np.asarray(bin_max, float)
+    offset = DROP_SPOTS_M[spot_index % len(DROP_SPOTS_M)]
+    spot = xyz + [*offset, 0.0]
+    yaw, margin = place_yaw(held_tcp, spot, yaw_rad, lo, hi)
+    if margin < SPOT_WALL_MARGIN_M and offset.any():  # too near a wall there: the middle
+        spot = xyz
+        yaw, _ = place_yaw(held_tcp, spot, yaw_rad, lo, hi)
+    return tool_down_pose(spot, yaw), release_z(float(spot[2]), float(held_tcp[:, 2].max()), rim_z_m)
+
+
+def may_hold_unseen(held_height_m: np.ndarray) -> bool:
+    """The held instance's seen points (their heights above the table) stop HIDDEN_HANG_M
+    or more short of the table (2nd percentile): more of it, or what it stands on, may
+    hang below them in the jaws, down to the table."""
+    return len(held_height_m) > 0 and float(np.percentile(held_height_m, 2.0)) >= HIDDEN_HANG_M
+
+
+def carry_over_z(held_height_m: np.ndarray, lift_z_m: float, place_z_m: float) -> float | None:
+    """TCP height to carry at before coming straight down to place.xyz: the lift height
+    when the jaws may hold more than was seen (`may_hold_unseen`) and the lift height is
+    above place.xyz; else None (one joint move to place.xyz)."""
+    return lift_z_m if may_hold_unseen(held_height_m) and lift_z_m > place_z_m else None
+
+
+def depart_rise_m(top_above_tcp_m: float, finger_depth_m: float, clearance_m: float) -> float:
+    """How far the TCP rises straight up after letting go: the fingertips (half a pad
+    below the TCP) to `clearance_m` above the held object's top (`top_above_tcp_m` above
+    the TCP at the grasp), where it would be had it come to rest between the fingers."""
+    return max(0.0, top_above_tcp_m + 0.5 * finger_depth_m + clearance_m)
