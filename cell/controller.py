@@ -33,7 +33,7 @@ import numpy as np
 
 from cell.config import SystemConfig
 from cell.machine import ACTIVE, PAUSABLE, State, attach_machine
-from cell.place import carry_over_z, depart_rise_m, may_hold_unseen, place_pose, tool_down_pose
+from cell.place import carry_over_z, may_hold_unseen, place_pose, tool_down_pose
 from cell.prefetch import Prefetch, Prefetched
 from cell.wiring import Devices, T_base_cam_of, gripper_geometry_of, pick_area_of
 from hal.base import ArmState, Frame
@@ -914,9 +914,8 @@ class CellController:
                                              "into_bin")])
         self.dev.gripper.open(timeout_s=5.0)
         self.holding = False
-        if not lost:  # back up before anything moves sideways
-            self._execute([self._linear_move(self.dev.arm.get_joint_positions(),
-                                             self._depart_pose(T_place), "out_of_bin")])
+        if T_release is not None and not lost:  # back up before anything moves sideways
+            self._execute([self._linear_move(self.dev.arm.get_joint_positions(), T_place, "out_of_bin")])
         if lost:  # the jaws closed on the way: the object fell out during the carry
             reason = getattr(self.dev.gripper, "last_reason", "") or "the object fell out of the jaws"
             self.rec.outcome, self.rec.reason = "dropped", f"on the way to the bin: {reason}"
@@ -924,16 +923,6 @@ class CellController:
         self.objects_picked += 1
         self.rec.outcome = "placed"
         return "placed"
-
-    def _depart_pose(self, T_place: np.ndarray) -> np.ndarray:
-        """Straight up from where the jaws opened, at least to T_place, until the
-        fingertips clear what was let go (cell.place.depart_rise_m), within the workspace."""
-        T = self.dev.arm.get_tcp_pose().copy()
-        g = self.cfg.gripper
-        rise = depart_rise_m(self.grasp.top_z_m - self.grasp.T_base_tcp[2, 3], g.finger_depth_m,
-                             g.collision_clearance_m)
-        T[2, 3] = min(max(T[2, 3] + rise, T_place[2, 3]), self.cfg.system.workspace.max[2])
-        return T
 
     def _retreat(self) -> str:
         T_now = self.dev.arm.get_tcp_pose()

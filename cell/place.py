@@ -37,11 +37,10 @@ hangs in the jaws) and the bin's inner box (`place.bin_min` / `bin_max`):
                   122) a bottle held by its neck swung its body into the bin's wall on
                   the descending joint move and fell out
 
-    `depart_rise_m` after the jaws open, the TCP goes straight up until the fingertips are
-                  above where the held object's top was, before anything moves sideways: an
-                  object let go onto the pile under the drop spot stays between the open
-                  fingers, and the transit dragged it over the wall (MuJoCo, System I
-                  scenarios 3 and 5, seeds 121, 160, 164: a mug on a soap bar, can and box)
+Measured and left out: rising straight up after the jaws open until the fingertips clear
+where the object's top was (a mug let go onto the pile had stayed between the fingers and
+been dragged out by the next transit): with the drop spots it changed no cell (the five
+cells named there read 100 / 100 % both ways) and cost 5-8 % picks per hour.
 """
 
 from __future__ import annotations
@@ -131,9 +130,3 @@ def carry_over_z(held_height_m: np.ndarray, lift_z_m: float, place_z_m: float) -
     above place.xyz; else None (one joint move to place.xyz)."""
     return lift_z_m if may_hold_unseen(held_height_m) and lift_z_m > place_z_m else None
 
-
-def depart_rise_m(top_above_tcp_m: float, finger_depth_m: float, clearance_m: float) -> float:
-    """How far the TCP rises straight up after letting go: the fingertips (half a pad
-    below the TCP) to `clearance_m` above the held object's top (`top_above_tcp_m` above
-    the TCP at the grasp), where it would be had it come to rest between the fingers."""
-    return max(0.0, top_above_tcp_m + 0.5 * finger_depth_m + clearance_m)

@@ -27,8 +27,11 @@ opening the jaws close from (travel over the stroke between, no grasp judged); t
 above are a straddling grasp's, so a rim pinch (one pad in a bowl's hollow) is refused as
 wider than the opening: the whole bowl lies across the jaws' line.
 
+Closing takes the share of close_time_s for the stroke the jaws travel before they stop
+(on the object, or shut), as the Modbus drivers wait for the gripper's "stopped" status.
 With physics (`SimContext.physics`, sim.physics: mujoco) none of these rules apply: closing
-drives the MuJoCo pads for close_time_s against their force limit, `caught` means they
+drives the MuJoCo pads against their force limit until they press with the full force and
+stand still (read every JAW_POLL_S, at most close_time_s), `caught` means they
 stopped on an object touching both pads at a width >= min_width_m, lifting and carrying
 hold (or lose) it by friction, and opening drops it where physics takes it (placed once it
 rests in the bin); a pre-shape sends the jaw servo to that opening. `last_reason` then
@@ -59,6 +62,7 @@ SWEEP_HEIGHT_M = 0.30  # length of the pads' approach path that must be free of 
 CENTRE_TOLERANCE = 0.30  # centroid offset across the jaws, as a fraction of the width
 PAD_CONTACT_M = 0.002  # an object within this of a pad's stop touches it (pad compliance)
 SLIP_LIFT_M = 0.02  # a slippery object slides out once lifted this far
+JAW_POLL_S = 0.02  # closing with physics: how often the jaws' "stopped" status is read
 GRIPPER_FAULTS = ("fault", "timeout")  # SimGripper.inject_fault kinds
 
 
@@ -241,12 +245,15 @@ class SimGripper(Gripper):
         physics = self.sim.physics
         if physics is not None:
             return self._close_physics(physics, timeout_s)
-        self._travel(timeout_s)
         with self.sim.lock:
             if self.sim.held_obj_id is not None:  # already closed on it: nothing changes
                 return GripResult(caught=True, width_m=self._opening_m)
             verdict = judge_grasp(self.sim.T_base_tcp, self._opening_m, self.spec,
                                   self.sim.world)
+        # The jaws travel until they stop: on the object, or shut (a real gripper reports
+        # "stopped" then: the Modbus drivers wait for that, not for the full stroke).
+        self._travel(timeout_s, (self._opening_m - verdict.width_m) / self.spec.max_opening_m)
+        with self.sim.lock:
             self.last_reason = verdict.reason
             self._opening_m = verdict.width_m
             if verdict.obj_id is None:
@@ -275,7 +282,7 @@ class SimGripper(Gripper):
             if self.sim.held_obj_id is not None:  # already closed on it: nothing changes
                 return GripResult(caught=True, width_m=physics.jaw_opening_m())
             physics.command_jaws(close=True)
-        self._travel(timeout_s)
+        self._travel_until_stopped(physics, timeout_s)
         with self.sim.lock:
             obj_id, width, reason = physics.grasp_verdict()
             self.last_reason = reason
@@ -315,6 +322,22 @@ class SimGripper(Gripper):
             raise DeviceTimeout(f"jaws need {wall_s:.3f} s to travel, timeout {timeout_s:.3f} s")
         time.sleep(wall_s)
         self.sim.advance(sim_s)
+
+    def _travel_until_stopped(self, physics, timeout_s: float) -> None:
+        """Closing with physics: JAW_POLL_S at a time until the pads press with the full
+        grip force and no longer move (the gripper's "stopped" status), at most the full
+        stroke's close_time_s."""
+        if not math.isinf(self.sim.speed_factor) and \
+                self.spec.close_time_s / self.sim.speed_factor > timeout_s:
+            self._travel(timeout_s)  # the full stroke would outlast the timeout: raises
+        left = self.spec.close_time_s
+        while left > 1e-9:
+            step = min(JAW_POLL_S, left)
+            self._travel(timeout_s, step / self.spec.close_time_s)
+            left -= step
+            with self.sim.lock:
+                if physics.jaws_stopped():
+                    return
 
     def _release(self, obj: SimObject) -> None:
         sim = self.sim

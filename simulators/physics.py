@@ -21,7 +21,7 @@ The MuJoCo scene mirrors the twins' World:
     actuator on their summed travel whose force is limited to the gripper's grip force
     (`GripperSpec.grip_force_n`); closing, opening and pre-shaping (to a given opening,
     before a rim grasp) ramp its target at the full stroke per close_time_s, as a real
-    gripper's speed setting.
+    gripper's speed setting; the gripper twin ends a close once `jaws_stopped()`.
 
 Timestep 2 ms, implicitfast integrator, elliptic friction cones (impratio 10), Newton
 solver, sleeping islands (objects at rest drop out of the pipeline until something touches
@@ -71,6 +71,7 @@ RELEASE_CHUNK_S = 0.04
 SLIP_CONFIRM_S = 0.03  # a held object out of contact with a pad this long has slipped
 BLOCKED_LAG_M = 0.002  # the hand this far behind its target along the tool axis: blocked
 PRESS_M = 0.01  # the jaw target runs this far past fully closed / open: full force
+JAW_STILL_M_S = 0.002  # jaw travel slower than this: the pads have stopped
 PALM_HEIGHT_M = 0.05  # the palm box (its footprint is the spec's palm_width_m × palm_thickness_m)
 HAND_MASS_KG = 0.8
 FINGER_MASS_KG = 0.05
@@ -591,6 +592,13 @@ class MujocoPhysics:
         side = np.concatenate([self._geom_side[g[:, 1]], self._geom_side[g[:, 0]]])
         hit = obj >= 0
         return tuple({int(o) for o in np.unique(obj[hit & (side == k)])} for k in (1, 2, 3))
+
+    def jaws_stopped(self) -> bool:
+        """The pads stand still (their travel slower than JAW_STILL_M_S) and press with
+        the full grip force: on an object, or shut."""
+        v = abs(float(self.data.ten_velocity[self._tendon]))
+        force = abs(float(self.data.actuator_force[self._actuator]))
+        return v < JAW_STILL_M_S and force >= 0.99 * self.gripper.grip_force_n
 
     def jaw_opening_m(self) -> float:
         """Distance between the pads' inner faces."""

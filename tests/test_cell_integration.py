@@ -148,15 +148,11 @@ def test_the_held_object_is_let_go_just_above_the_bins_rim(rim_z_m, tmp_path):
                 assert names[k - 1] == "to_place" and names[k + 1:k + 3] == ["open", "out_of_bin"]
 
 
-def test_the_carry_keeps_what_may_hang_unseen_high_and_the_hand_departs_straight_up(tmp_path):
+def test_what_may_hang_unseen_in_the_jaws_is_carried_at_the_lift_height(tmp_path):
     """System I scenario 5 seed 0 (stacks): the top object of a stack stops short of the
     table, so what it stands on may come along below it; the carry keeps the TCP at the
-    lift height until over place.xyz, then comes straight down (cell.place.carry_over_z).
-    An object seen down to the table goes to place.xyz in one joint move. After the jaws
-    open the hand goes straight up until the fingertips clear where the object's top
-    was (cell.place.depart_rise_m) before it moves sideways."""
-    from cell.place import depart_rise_m
-
+    lift height until over the bin, then comes straight down (cell.place.carry_over_z).
+    An object seen down to the table goes over the bin in one joint move."""
     cfg = load_system(CONFIGS / "system1.yaml")
     devices = build_devices(cfg, sim=True, scenario=5, seed=0, speed_factor=math.inf)
     ends, execute, open_jaws = [], devices.arm.execute, devices.gripper.open
@@ -176,10 +172,7 @@ def test_the_carry_keeps_what_may_hang_unseen_high_and_the_hand_departs_straight
     def on_cycle(rec, ctl):
         if rec.outcome == "placed":
             k = max(i for i, (name, _) in enumerate(ends) if name == "to_place")
-            g = cfg.gripper
-            rise = depart_rise_m(ctl.grasp.top_z_m - ctl.grasp.T_base_tcp[2, 3], g.finger_depth_m,
-                                 g.collision_clearance_m)
-            cycles.append((rec.grasp.get("carry_over_z_m"), ends[k:k + 4], rise))
+            cycles.append((rec.grasp.get("carry_over_z_m"), ends[k:k + 3]))
 
     opts = RunOptions(sim=True, scenario=5, seed=0, max_cycles=4, speed_factor=math.inf)
     report = run_cell(cfg, devices, opts, tmp_path, on_cycle=on_cycle)
@@ -187,16 +180,14 @@ def test_the_carry_keeps_what_may_hang_unseen_high_and_the_hand_departs_straight
     place = np.asarray(cfg.system.place.xyz)
     over = [c for c in cycles if c[0] is not None]
     assert over and len(over) < len(cycles)  # both kinds in this run
-    for over_z, moves, rise in cycles:
+    for over_z, moves in cycles:
         names = [name for name, _ in moves]
         spot = moves[0][1]  # over the bin: place.xyz or a drop spot beside it (cell.place)
         assert np.linalg.norm(spot[:2] - place[:2]) < 0.06
         if over_z is None:
-            assert names[:3] == ["to_place", "open", "out_of_bin"]
+            assert names[:2] == ["to_place", "open"]
             assert spot[2] == pytest.approx(place[2], abs=2e-3)
         else:
-            assert over_z > place[2] and names == ["to_place", "down_to_place", "open", "out_of_bin"]
+            assert over_z > place[2] and names == ["to_place", "down_to_place", "open"]
             assert spot[2] == pytest.approx(over_z, abs=2e-3)
             assert np.allclose(moves[1][1], [*spot[:2], place[2]], atol=2e-3)
-        opened, departed = moves[names.index("open")][1], moves[names.index("out_of_bin")][1]
-        assert rise > 0.02 and np.allclose(departed, opened + [0.0, 0.0, rise], atol=2e-3)

@@ -76,7 +76,9 @@ def test_catches_a_box_centred_between_the_jaws():
     assert result.width_m == pytest.approx(0.025, abs=0.001)
     assert gripper.width_m() == result.width_m
     assert sim.held_obj_id == 1 and not box.on_table and sim.world.version > version
-    assert sim.sim_time_s == pytest.approx(t0 + SPEC.close_time_s)
+    # the jaws stop on the box: the 60 mm of stroke from open to 25 mm, not the full one
+    travel = (SPEC.max_opening_m - result.width_m) / SPEC.max_opening_m
+    assert sim.sim_time_s == pytest.approx(t0 + travel * SPEC.close_time_s)
     lifted = tcp_pose(0.40, 0.0, GRASP_Z + 0.10, np.pi / 2)
     sim.set_tcp(lifted)  # the held object travels with the TCP
     assert box.T_base_obj[2, 3] == pytest.approx(0.10)

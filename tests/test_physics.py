@@ -166,9 +166,23 @@ def test_non_convex_shapes_are_decomposed_from_the_shipped_library():
 
 # ---------------------------------------------------------------- grasps
 def test_a_block_is_caught_lifted_and_placed_in_the_bin(cfg2):
+    """Closing ends once the pads press on the block with the full force and stand still
+    (the gripper's "stopped"): the jaws travel 60 of the 2F-85's 85 mm, so well inside
+    close_time_s, and the grip holds through lift and carry."""
     world = scene([("block_50x25x25", 0.45, 0.0, 0.3), ("block_25x25x25", 0.52, 0.10, 0.0)])
     cell = Cell(world, cfg2)
+    close, timed = cell.gripper.close_jaws, []
+
+    def timed_close(*args, **kwargs):
+        t0 = cell.sim.sim_time_s
+        result = close(*args, **kwargs)
+        timed.append(cell.sim.sim_time_s - t0)
+        return result
+
+    cell.gripper.close_jaws = timed_close
     caught, lifted, placed = cell.pick_and_place(0)
+    stroke = (cell.gripper.spec.max_opening_m - cell.caught.width_m) / cell.gripper.spec.max_opening_m
+    assert stroke * cell.gripper.spec.close_time_s < timed[0] < 0.9 * cell.gripper.spec.close_time_s
     assert cell.caught.caught and 0.023 < cell.caught.width_m < 0.0255
     assert caught.startswith("caught object 0, 0.02")
     assert cell.width_after_lift > 0.02 and lifted == caught  # still held after the lift
