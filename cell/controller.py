@@ -783,7 +783,7 @@ class CellController:
         others = SceneObstacles(self._scene_without(grasp))
         transit = [self._joint_move(q_pre, "transit")]
         if others.first_hit(self.dev.model, transit[0].q_rad, TRANSIT_CLEARANCE_M) is not None:
-            transit = self._transit_over_scene(T_pre, q_pre, others)
+            transit = self._over_scene(T_pre, q_pre, others, 0.0, "transit")
         descend = self._linear_move(q_pre, T_grasp, "descend")
         return [*transit, descend]
 
@@ -793,25 +793,25 @@ class CellController:
         mine = [grasp.instance_id, grasp.checks.get("pair_with")]
         return scene.p_base[~np.isin(scene.label, [i for i in mine if i is not None])]
 
-    def _transit_over_scene(self, T_pre: np.ndarray, q_pre: np.ndarray,
-                            others: SceneObstacles) -> list[JointTrajectory]:
-        """Up to TRANSIT_OVER_M above the highest observed point (straight up first when
-        lower), across by a joint move, straight down to the pre-grasp pose; MotionError
-        when that too comes near the scene."""
-        z = float(others.points[:, 2].max(initial=T_pre[2, 3])) + TRANSIT_OVER_M
+    def _over_scene(self, T_goal: np.ndarray, q_goal: np.ndarray, others: SceneObstacles,
+                    hang_m: float, label: str) -> list[JointTrajectory]:
+        """Up to TRANSIT_OVER_M above the highest observed point, plus `hang_m` for what
+        hangs below the TCP (straight up first when lower), across by a joint move,
+        straight down to T_goal; MotionError when that too comes near the scene."""
+        z = float(others.points[:, 2].max(initial=T_goal[2, 3])) + TRANSIT_OVER_M + hang_m
         moves, q = [], self.dev.arm.get_joint_positions()
         T_now = self.dev.model.fk(q)
         if T_now[2, 3] < z:
             T_up = T_now.copy()
             T_up[2, 3] = z
-            moves.append(self._linear_move(q, T_up, "transit_up"))
+            moves.append(self._linear_move(q, T_up, f"{label}_up"))
             q = moves[-1].q_rad[-1]
-        T_over = T_pre.copy()
-        T_over[2, 3] = max(z, T_pre[2, 3])
-        q_over = self._ik(T_over, q_pre)
-        moves.append(self._timed_plan(plan_joint_move, q, q_over, self.limits, label="transit"))
-        if T_over[2, 3] > T_pre[2, 3]:
-            moves.append(self._linear_move(q_over, T_pre, "transit_down"))
+        T_over = T_goal.copy()
+        T_over[2, 3] = max(z, T_goal[2, 3])
+        q_over = self._ik(T_over, q_goal)
+        moves.append(self._timed_plan(plan_joint_move, q, q_over, self.limits, label=label))
+        if T_over[2, 3] > T_goal[2, 3]:
+            moves.append(self._linear_move(q_over, T_goal, f"{label}_down"))
         for move in moves:
             hit = others.first_hit(self.dev.model, move.q_rad, TRANSIT_CLEARANCE_M)
             if hit is not None:
@@ -901,13 +901,39 @@ class CellController:
         plain = tool_down_pose(np.asarray(place.xyz, dtype=float), place.yaw_rad)
         return plain, self._ik(plain, q), None, None
 
+    def _carry(self, T_place: np.ndarray, q_place: np.ndarray,
+               q_over: np.ndarray | None) -> list[JointTrajectory]:
+        """The moves over the bin, the joint move among them labelled `to_place`: that one
+        move, or, when its arm or gripper would come within TRANSIT_CLEARANCE_M of the
+        observed scene (the held instance aside), straight up until what the jaws hold
+        clears the highest observed point by TRANSIT_OVER_M, across, and down to where the
+        carry would have ended (`cell.controller._over_scene`). MuJoCo, System I
+        scenario 5 seed 242: carrying a box, a finger swept a mug off the can it stood on
+        and out of the pick area."""
+        q_goal = q_place if q_over is None else q_over
+        carry = self._joint_move(q_goal, "to_place")
+        others = SceneObstacles(self._scene_without(self.grasp))
+        if others.first_hit(self.dev.model, carry.q_rad, TRANSIT_CLEARANCE_M) is None:
+            return [carry]
+        T_goal = self.dev.model.fk(q_goal)
+        hang = self.held_radius_m  # as far as the held object reaches from the TCP
+        try:
+            moves = self._over_scene(T_goal, q_goal, others, hang, "to_place")
+        except MotionError as exc:
+            log.info("carrying straight to the bin: %s", exc)
+            return [carry]
+        return moves
+
     def _place(self) -> str:
         T_place, q_place, T_release, q_over = self._place_target()
-        carry = self._joint_move(q_place if q_over is None else q_over, "to_place")
-        self._start_prefetch(carry, self.held_radius_m)
-        self._execute([carry])
+        moves = self._carry(T_place, q_place, q_over)
+        k = next(i for i, m in enumerate(moves) if m.label == "to_place")
+        self._execute(moves[:k])
+        self._start_prefetch(moves[k], self.held_radius_m)
+        self._execute(moves[k:])
         if q_over is not None and self.dev.gripper.width_m() >= self.cfg.gripper.min_width_m:
-            self._execute([self._linear_move(q_over, T_place, "down_to_place")])
+            self._execute([self._linear_move(self.dev.arm.get_joint_positions(), T_place,
+                                             "down_to_place")])
         lost = self.dev.gripper.width_m() < self.cfg.gripper.min_width_m
         if T_release is not None and not lost:
             self._execute([self._linear_move(self.dev.arm.get_joint_positions(), T_release,

@@ -191,3 +191,30 @@ def test_what_may_hang_unseen_in_the_jaws_is_carried_at_the_lift_height(tmp_path
             assert over_z > place[2] and names == ["to_place", "down_to_place", "open"]
             assert spot[2] == pytest.approx(over_z, abs=2e-3)
             assert np.allclose(moves[1][1], [*spot[:2], place[2]], atol=2e-3)
+
+
+def test_a_carry_that_would_sweep_the_scene_goes_over_it(tmp_path):
+    """System I scenario 5 seed 242: the straight joint move from the first lift to the bin
+    would bring a finger near a mug standing on a can (in MuJoCo it swept the mug off and
+    out of the pick area). The carry goes straight up until the held box clears the
+    highest observed point, across, and down over the bin."""
+    cfg = load_system(CONFIGS / "system1.yaml")
+    devices = build_devices(cfg, sim=True, scenario=5, seed=242, speed_factor=math.inf)
+    ends, execute = [], devices.arm.execute
+
+    def spy_execute(traj, *args, **kwargs):
+        result = execute(traj, *args, **kwargs)
+        ends.append((traj.label, devices.arm.get_tcp_pose()[:3, 3].copy()))
+        return result
+
+    devices.arm.execute = spy_execute
+    opts = RunOptions(sim=True, scenario=5, seed=242, max_cycles=1, speed_factor=math.inf)
+    report = run_cell(cfg, devices, opts, tmp_path)
+    assert report["objects_picked"] == 1
+    names = [name for name, _ in ends]
+    k = names.index("lift")
+    assert names[k + 1:k + 4] == ["to_place_up", "to_place", "to_place_down"]
+    lift, up, across, down = (p for _, p in ends[k:k + 4])
+    assert np.allclose(up[:2], lift[:2], atol=2e-3) and up[2] > lift[2] + 0.02  # straight up
+    assert across[2] == pytest.approx(up[2], abs=2e-3)
+    assert down[2] == pytest.approx(cfg.system.place.xyz[2], abs=2e-3)
