@@ -912,6 +912,8 @@ class CellController:
         and out of the pick area."""
         q_goal = q_place if q_over is None else q_over
         carry = self._joint_move(q_goal, "to_place")
+        if self.cloud is None:  # carried to the bin after a reset: nothing seen since
+            return [carry]
         others = SceneObstacles(self._scene_without(self.grasp))
         if others.first_hit(self.dev.model, carry.q_rad, TRANSIT_CLEARANCE_M) is None:
             return [carry]
