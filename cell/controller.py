@@ -901,13 +901,12 @@ class CellController:
         plain = tool_down_pose(np.asarray(place.xyz, dtype=float), place.yaw_rad)
         return plain, self._ik(plain, q), None, None
 
-    def _carry(self, T_place: np.ndarray, q_place: np.ndarray,
-               q_over: np.ndarray | None) -> list[JointTrajectory]:
+    def _carry(self, q_place: np.ndarray, q_over: np.ndarray | None) -> list[JointTrajectory]:
         """The moves over the bin, the joint move among them labelled `to_place`: that one
         move, or, when its arm or gripper would come within TRANSIT_CLEARANCE_M of the
         observed scene (the held instance aside), straight up until what the jaws hold
         clears the highest observed point by TRANSIT_OVER_M, across, and down to where the
-        carry would have ended (`cell.controller._over_scene`). MuJoCo, System I
+        carry would have ended (`_over_scene`). MuJoCo, System I
         scenario 5 seed 242: carrying a box, a finger swept a mug off the can it stood on
         and out of the pick area."""
         q_goal = q_place if q_over is None else q_over
@@ -920,15 +919,14 @@ class CellController:
         T_goal = self.dev.model.fk(q_goal)
         hang = self.held_radius_m  # as far as the held object reaches from the TCP
         try:
-            moves = self._over_scene(T_goal, q_goal, others, hang, "to_place")
+            return self._over_scene(T_goal, q_goal, others, hang, "to_place")
         except MotionError as exc:
             log.info("carrying straight to the bin: %s", exc)
             return [carry]
-        return moves
 
     def _place(self) -> str:
         T_place, q_place, T_release, q_over = self._place_target()
-        moves = self._carry(T_place, q_place, q_over)
+        moves = self._carry(q_place, q_over)
         k = next(i for i, m in enumerate(moves) if m.label == "to_place")
         self._execute(moves[:k])
         self._start_prefetch(moves[k], self.held_radius_m)
