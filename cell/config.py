@@ -317,11 +317,14 @@ METHODS = ("baseline", "pointgroup", "pbnet", "cdrgp", "closed_pointgroup", "clo
 def _perception_bounds(name: str, kind: type) -> dict:
     """Range of a perception parameter, by its name: eq. 5's α and Alg. 1's C_θ are
     shares; lengths (`_m`: voxel, radii, distances, H_m's reference height) are positive
-    (0 divides by zero or loops) and below MAX_PERCEPTION_M; angles are degrees."""
+    (0 divides by zero or loops) and below MAX_PERCEPTION_M; angles are degrees (the veil
+    filter's below 90°, 0 = off)."""
     if name in ("alpha", "c_theta"):
         return {"ge": 0, "le": 1}
     if name.endswith("_m"):
         return {"gt": 0, "le": MAX_PERCEPTION_M}
+    if name == "veil_angle_deg":  # a ray-step angle: 90° would mark every depth step
+        return {"ge": 0, "lt": 90}
     if name.endswith("_deg"):
         return {"ge": 0, "le": 180}
     if kind is int:

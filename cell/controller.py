@@ -593,8 +593,10 @@ class CellController:
         """Frame → base-frame cloud (eq. 3) → instances with SC (eq. 5); and the ms it took."""
         t0 = time.perf_counter()
         k = f.intrinsics  # a frame whose size disagrees with its intrinsics is refused
+        P = self.cfg.system.perception
         cloud = frame_to_cloud(f.depth_m, f.K, self.T_base_cam, f.color,
-                               size_px=(k.width_px, k.height_px))
+                               size_px=(k.width_px, k.height_px),
+                               veil_angle_deg=P.veil_angle_deg, veil_min_jump_m=P.veil_min_jump_m)
         instances = self.detector.detect(cloud, self.pick_area.min_m, self.pick_area.max_m)
         return cloud, instances, (time.perf_counter() - t0) * 1e3
 

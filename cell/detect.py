@@ -95,7 +95,9 @@ class FrameDetector:
         k = frame.intrinsics
         t0 = time.perf_counter()
         cloud = frame_to_cloud(frame.depth_m, frame.K, self.T_base_cam, frame.color,
-                               size_px=(k.width_px, k.height_px))
+                               size_px=(k.width_px, k.height_px),
+                               veil_angle_deg=self.params.veil_angle_deg,
+                               veil_min_jump_m=self.params.veil_min_jump_m)
         t1 = time.perf_counter()
         found = self.detector.detect(cloud, self.area.min_m, self.area.max_m)
         # ids from 1 (SC order): the label of the instance's pixels

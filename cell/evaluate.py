@@ -91,8 +91,10 @@ def _timed_detect(detector, frame, T_base_cam: np.ndarray, area, stages: dict) -
     voxel count (the detector's own voxel cloud) appended to `stages`."""
     k = frame.intrinsics
     t0 = time.perf_counter()
+    P = detector.params
     cloud = frame_to_cloud(frame.depth_m, frame.K, T_base_cam, frame.color,
-                           size_px=(k.width_px, k.height_px))
+                           size_px=(k.width_px, k.height_px), veil_angle_deg=P.veil_angle_deg,
+                           veil_min_jump_m=P.veil_min_jump_m)
     t1 = time.perf_counter()
     detector.detect(cloud, area.min_m, area.max_m)
     t2 = time.perf_counter()
@@ -241,7 +243,9 @@ def _scene_detections(methods: tuple[str, ...], checkpoint: str | None,
 
     cfg_path, scenario, scene_seed = job
     rig, area, n_theta, detectors = _detectors(cfg_path, methods, checkpoint, overrides)
-    scene = render_scene(world_of(scenario, scene_seed, realism), rig, scene_seed)
+    P = next(iter(detectors.values())).params  # the cell's deprojection, veils dropped
+    scene = render_scene(world_of(scenario, scene_seed, realism), rig, scene_seed,
+                         veil_angle_deg=P.veil_angle_deg, veil_min_jump_m=P.veil_min_jump_m)
     cloud = PointCloud(scene["xyz"].astype(np.float64), scene["rgb"])
     gt = scene["instance"].astype(np.int64)
     _, counts = np.unique(gt[gt >= 0], return_counts=True)

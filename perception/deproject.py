@@ -45,6 +45,43 @@ def depth_to_points_cam(depth_m: np.ndarray, K: np.ndarray) -> tuple[np.ndarray,
     return p_cam, pixel_index
 
 
+def veil_pixels(depth_m: np.ndarray, K: np.ndarray, min_angle_rad: float,
+                min_jump_m: float) -> np.ndarray:
+    """H×W mask of the pixels on a veil: mixed depths along a depth edge, between the near
+    and the far side, which stereo cameras return and which join an object to what lies
+    behind it (the issue's "streak of mixed-depth pixels under the box's edge").
+
+    A step between two neighbouring pixels (4-neighbourhood) is steep when it lies within
+    `min_angle_rad` of the viewing ray — the depths differ by more than a pixel's
+    footprint at that depth (z / f) over tan(min_angle_rad) — and by more than
+    `min_jump_m` (the floor keeps sensor noise on far, finely sampled surfaces out); the
+    ray is taken along the optical axis (off it the test is a little laxer, by the ray's
+    obliquity: under 15 % within 30° of the axis). A pixel with steep steps on both sides
+    along a row or a column is on a veil: a mixed pixel hangs between the two sides,
+    while the last true pixel of an edge, or of a corner, has one steep step per axis
+    and stays (the ray-step angle of laser scanners' shadow-point filters, PCL's
+    ShadowPoints). Measured on the D455 twin (seeds 300000–300004, `cdrgp`): marking
+    both pixels of each steep step cost 3.5 AP50 points on the old twins, and marking
+    pixels with any two steep steps (block corners) split blocks; this rule changes no
+    old-twin figure."""
+    z = np.asarray(depth_m, dtype=np.float32)
+    K = _check_intrinsics(K)
+    # step > (z_a + z_b) / 2 / f / tan θ  ⇔  2 |z_b − z_a| > (z_a + z_b) · k
+    k = np.float32(1.0 / (min(K[0, 0], K[1, 1]) * np.tan(min_angle_rad)))
+    jump2 = np.float32(2.0 * min_jump_m)
+    veil = np.zeros(z.shape, dtype=bool)
+    for axis in (0, 1):
+        za, zb = (z[:-1], z[1:]) if axis == 0 else (z[:, :-1], z[:, 1:])
+        step2 = np.abs(zb - za)
+        step2 *= 2
+        steep = (step2 > (za + zb) * k) & (step2 > jump2) & (za > 0) & (zb > 0)
+        if axis == 0:  # steep on both sides along this axis
+            veil[1:-1] |= steep[:-1] & steep[1:]
+        else:
+            veil[:, 1:-1] |= steep[:, :-1] & steep[:, 1:]
+    return veil
+
+
 def camera_to_base(p_cam: np.ndarray, R: np.ndarray, T: np.ndarray) -> np.ndarray:
     """Paper eq. 3 for column vectors: p_base = R p_cam + T.
 
@@ -98,14 +135,19 @@ def check_frame(depth_m: np.ndarray, T_base_cam: np.ndarray, color: np.ndarray |
 
 def frame_to_cloud(depth_m: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray,
                    color: np.ndarray | None = None,
-                   size_px: tuple[int, int] | None = None) -> PointCloud:
+                   size_px: tuple[int, int] | None = None,
+                   veil_angle_deg: float = 0.0, veil_min_jump_m: float = 0.0) -> PointCloud:
     """Depth (+ registered colour) image → base-frame PointCloud (paper "Data Collection",
     eq. 3). `T_base_cam` is the 4×4 hand-eye calibration; rgb is kept when `color`
     (H×W×3 uint8, same size as depth) is given; `size_px` is the (width, height) of the
     image `K` belongs to (a camera frame's intrinsics). The frame is checked first
-    (check_frame)."""
+    (check_frame). With `veil_angle_deg` > 0 the pixels of veils (veil_pixels) carry no
+    point."""
     check_frame(depth_m, T_base_cam, color, size_px)
     T_base_cam = np.asarray(T_base_cam, dtype=float)
+    if veil_angle_deg > 0:
+        depth_m = np.where(veil_pixels(depth_m, K, np.radians(veil_angle_deg), veil_min_jump_m),
+                           0.0, depth_m)
     p_cam, pixel_index = depth_to_points_cam(depth_m, K)
     p_base = camera_to_base(p_cam, T_base_cam[:3, :3], T_base_cam[:3, 3])
     rgb = None if color is None else np.asarray(color).reshape(-1, 3)[pixel_index]

@@ -104,6 +104,8 @@ HOSTILE = [
      "perception.voxel_size_m", "system1.yaml"),
     ("zero_height_ref", "system1.yaml", _set("perception", "height_ref_m", 0.0),
      "perception.height_ref_m", "system1.yaml"),
+    ("veil_angle_90", "system1.yaml", _set("perception", "veil_angle_deg", 90.0),
+     "perception.veil_angle_deg", "system1.yaml"),
     ("unknown_option_key", "system1.yaml", _set("robot", "options", {"hots": "192.168.1.200"}),
      "robot.options.hots", "system1.yaml"),
     ("unknown_gripper_option", "system1.yaml", _set("gripper", "options", "bauds", 9600),

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from perception.baseline import BaselineDetector, voxel_downsample
-from perception.deproject import camera_to_base, depth_to_points_cam, frame_to_cloud
+from perception.deproject import camera_to_base, depth_to_points_cam, frame_to_cloud, veil_pixels
 from perception.errors import EmptyCloud, InvalidInput, PlaneNotFound
 from perception.scoring import grasp_order, height_score, scorenet_ddagger
 from perception.types import Instance, PerceptionParams, PointCloud, TablePlane
@@ -174,6 +174,43 @@ def test_frame_to_cloud_keeps_colour_of_valid_pixels():
     assert cloud.rgb.tolist() == [[10, 20, 30]]
     np.testing.assert_allclose(cloud.p_base[0], T_BASE_CAM[:3, :3] @ [
         (2 - 639.5) * 0.8 / 640, (1 - 359.5) * 0.8 / 640, 0.8] + T_BASE_CAM[:3, 3], atol=1e-6)
+
+
+def _step_with_veil() -> tuple[np.ndarray, np.ndarray]:
+    """A D455 depth image: table at 0.80 m, a block's top at 0.75 m on columns ≥ 60, and
+    between them (columns 58–59) two mixed pixels per row at 0.77 and 0.78 m; the true
+    mask of those mixed pixels."""
+    depth = np.full((40, 120), 0.80, dtype=np.float32)
+    depth[:, 60:] = 0.75
+    depth[:, 58], depth[:, 59] = 0.78, 0.77
+    mixed = np.zeros(depth.shape, dtype=bool)
+    mixed[:, 58:60] = True
+    return depth, mixed
+
+
+def test_veil_pixels_mark_mixed_depths_at_an_edge_and_nothing_on_smooth_surfaces():
+    depth, mixed = _step_with_veil()
+    veil = veil_pixels(depth, K_D455, np.radians(10), 0.005)
+    # the mixed pixels and nothing else: the last true pixel on either side stays
+    assert np.array_equal(veil, mixed)
+    # a plane tilted 60° from the image plane (steep, yet 30° off the rays) carries no
+    # veil; 1 mm of noise on a flat one (the D455 twin's at 0.8 m) a few specks at most
+    u = np.arange(120, dtype=np.float32)
+    slope = np.tile(0.8 + u * (0.8 / 640) * np.tan(np.radians(60)), (40, 1))
+    assert not veil_pixels(slope, K_D455, np.radians(10), 0.005).any()
+    noisy = 0.8 + 0.001 * np.random.default_rng(0).standard_normal((40, 120)).astype(np.float32)
+    assert veil_pixels(noisy, K_D455, np.radians(10), 0.005).mean() < 0.005
+    # a pixel without a return is never on a veil, nor its neighbour through it
+    depth[:, 58:60] = 0.0
+    assert not veil_pixels(depth, K_D455, np.radians(10), 0.005).any()
+
+
+def test_frame_to_cloud_drops_veil_pixels_only_when_asked():
+    depth, mixed = _step_with_veil()
+    assert len(frame_to_cloud(depth, K_D455, T_BASE_CAM).p_base) == depth.size
+    cloud = frame_to_cloud(depth, K_D455, T_BASE_CAM, veil_angle_deg=10, veil_min_jump_m=0.005)
+    assert len(cloud.p_base) == depth.size - 2 * depth.shape[0]
+    assert not np.isin(cloud.pixel_index, np.flatnonzero(mixed)).any()
 
 
 def test_deprojection_of_two_megapixels_is_fast():

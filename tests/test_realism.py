@@ -303,6 +303,27 @@ def test_d455_mixed_pixels_lie_between_foreground_and_background():
     np.testing.assert_array_equal(off.depth_m, z0)  # only the sensor effect mixes depths
 
 
+def test_the_cells_veil_filter_drops_most_d455_mixed_pixels_and_little_else():
+    """perception.deproject.veil_pixels at 10° (the README's setting for stereo cameras) on
+    the D455 twin's touching blocks: most mixed pixels more than 4 mm off their ray's
+    surface are dropped, and almost none of the true pixels."""
+    from perception.deproject import veil_pixels
+    from perception.types import PerceptionParams
+
+    P = dataclasses.replace(PerceptionParams(), veil_angle_deg=10.0)
+    spec = _spec(2, _system(2)[0].intrinsics, noise_free=True, speckle_density=0.0,
+                 stereo_baseline_m=0.0)  # full size: the filter's angle is per pixel
+    clean, _ = _capture(make_world(6, 1), dataclasses.replace(
+        spec, artefacts=dataclasses.replace(spec.artefacts, flying_prob=0.0)), 2)
+    frame, _ = _capture(make_world(6, 1, Realism(sensor=True)), spec, 2)
+    K = spec.intrinsics.K
+    mixed = np.abs(frame.depth_m - clean.depth_m) > 0.004
+    veil = veil_pixels(frame.depth_m, K, np.radians(P.veil_angle_deg), P.veil_min_jump_m)
+    assert mixed.sum() > 200 and veil[mixed].mean() > 0.6
+    true = (frame.depth_m > 0) & (np.abs(frame.depth_m - clean.depth_m) < 1e-4)
+    assert P.veil_angle_deg > 0 and veil[true].mean() < 0.01
+
+
 def test_occlusion_band_is_as_wide_as_the_disparity_jump():
     """A 40 px block at z_near before a wall at 0.8 m: the band the second imager cannot see
     is fx·b·(1/z_near − 1/0.8) wide, beside the block on the first imager's side (away from
