@@ -6,7 +6,7 @@ import torch
 
 from perception.errors import EmptyCloud, InvalidCheckpoint, InvalidInput
 from perception.nn.losses import offset_losses, score_loss, soft_iou_target
-from perception.nn.model import PolicyNet, load_checkpoint, voxelize
+from perception.nn.model import PolicyNet, load_checkpoint, table_level, voxelize
 
 VOXEL = 0.005
 SMALL = dict(num_classes=3, widths=(8, 16), voxel_size_m=VOXEL)
@@ -123,7 +123,7 @@ def test_checkpoint_round_trip_with_weights_only(tmp_path):
     net.save(path, extra={"step": 7, "note": "x", "hist": [0.5, None]})
     raw = torch.load(path, weights_only=True)
     assert raw["config"] == {"num_classes": 3, "widths": [8, 16], "voxel_size_m": VOXEL,
-                             "backend": "torch", "blocks": 1}
+                             "backend": "torch", "blocks": 1, "features": "xyz"}
     loaded, extra = load_checkpoint(path)
     assert extra == {"step": 7, "note": "x", "hist": [0.5, None]}
     a, b = net.predict(xyz), PolicyNet.load(path).predict(xyz)
@@ -131,6 +131,37 @@ def test_checkpoint_round_trip_with_weights_only(tmp_path):
     np.testing.assert_array_equal(a.offset_m, b.offset_m)
     proposal = [np.flatnonzero(obj == 0)]
     assert net.score_proposals(a, proposal) == loaded.score_proposals(b, proposal)
+
+
+def test_a_height_feature_net_does_not_see_where_in_the_scene_a_voxel_lies(tmp_path):
+    """features="height": one input channel, z above the table. Adding a patch of table 1 m
+    away moves the scene centre: the xyz net's outputs on the block change, the height
+    net's do not (no sparse conv reaches across the gap). Files without the key (the
+    boxes model's) load as "xyz"."""
+    xyz, obj = tabletop_points(seed=6)
+    far = tabletop_points(seed=7)[0][::4] + [1.0, 0.0, 0.0]
+    far[:, 2] = table_level(xyz[:, 2], VOXEL)  # the table level stays where it was
+    block = np.flatnonzero(obj == 0)
+    assert voxelize(xyz, VOXEL, "height").feats.shape[1] == 1
+    np.testing.assert_array_equal(voxelize(xyz, VOXEL, "height").feats[:, 0],
+                                  voxelize(xyz, VOXEL).feats[:, 2])
+    torch.manual_seed(0)
+    height = PolicyNet(**SMALL, features="height")
+    xyz_net = small_net()
+    for net, same in ((height, True), (xyz_net, False)):
+        alone = net.predict(xyz)
+        beside = net.predict(np.concatenate([xyz, far]))
+        diff = np.abs(alone.offset_m[block] - beside.offset_m[block]).max()
+        assert (diff < 1e-6) == same, (net.features, diff)
+    height.save(tmp_path / "h.pt")
+    assert PolicyNet.load(tmp_path / "h.pt").features == "height"
+    raw = torch.load(tmp_path / "h.pt", weights_only=True)
+    del raw["config"]["features"]
+    raw["state_dict"] = xyz_net.state_dict()
+    torch.save(raw, tmp_path / "old.pt")
+    assert PolicyNet.load(tmp_path / "old.pt").features == "xyz"
+    with pytest.raises(InvalidInput, match="features must be one of"):
+        PolicyNet(**SMALL, features="rgb")
 
 
 def test_checkpoint_errors(tmp_path):

@@ -23,10 +23,14 @@ from perception.nn.sparse import SparseTensor, get_backend
 from perception.nn.unet import SparseUNet
 
 CHECKPOINT_FORMAT = "cdrgp-policynet-v1"
-# Input per voxel: centroid x, y about the scene centre and z above the table level, in
-# decimetres so the pick area spans O(1) values. xyz only: the paper makes rgb optional,
-# and leaving it out keeps the net blind to camera colour differences.
-IN_CHANNELS = 3
+# Input per voxel (`features`), in decimetres so the pick area spans O(1) values: "xyz",
+# centroid x, y about the scene centre and z above the table level (the boxes model);
+# "height", z above the table level only, so nothing tells the net where in the scene a
+# voxel lies (the open model: with x, y it learnt that the pick area's edges, where its
+# training scenes put base plates and cables, are background, and called objects near
+# the edges of a real frame's larger pick area background). Geometry only: the paper
+# makes rgb optional, and leaving it out keeps the net blind to camera colour differences.
+FEATURES = {"xyz": 3, "height": 1}  # → input channels
 FEATURE_UNIT_M = 0.1
 # The offset head outputs centimetres: block offsets are O(1) cm.
 OFFSET_UNIT_M = 0.01
@@ -46,7 +50,7 @@ class VoxelGrid:
     coords: np.ndarray  # (V, 3) int64 ≥ 0
     voxel_of_point: np.ndarray  # (N,) int64, the voxel each input point fell in
     centroid_m: np.ndarray  # (V, 3) float64, mean of the voxel's points (input frame)
-    feats: np.ndarray  # (V, IN_CHANNELS) float32 network input
+    feats: np.ndarray  # (V, FEATURES[features]) float32 network input
 
 
 def table_level(z: np.ndarray, voxel_size_m: float) -> float:
@@ -61,7 +65,7 @@ def table_level(z: np.ndarray, voxel_size_m: float) -> float:
     return float(z[np.abs(z - peak) <= voxel_size_m / 2].mean())
 
 
-def voxelize(xyz: np.ndarray, voxel_size_m: float) -> VoxelGrid:
+def voxelize(xyz: np.ndarray, voxel_size_m: float, features: str = "xyz") -> VoxelGrid:
     """Voxel grid of a scene, with the table level mid-voxel.
 
     baseline.voxel_downsample anchors its grid at the points' minimum, which is wherever
@@ -84,6 +88,8 @@ def voxelize(xyz: np.ndarray, voxel_size_m: float) -> VoxelGrid:
     # Centre on the voxels, not the points: a denser camera must not move the centre.
     centre = np.array([*centroid[:, :2].mean(axis=0), z_table])
     feats = ((centroid - centre) / FEATURE_UNIT_M).astype(np.float32)
+    if features == "height":
+        feats = np.ascontiguousarray(feats[:, 2:])
     return VoxelGrid(coords, voxel_of_point, centroid, feats)
 
 
@@ -131,8 +137,11 @@ def _plain(value, where: str) -> None:
 
 class PolicyNet(nn.Module):
     def __init__(self, num_classes: int, widths: Sequence[int] = (16, 32, 48, 64),
-                 voxel_size_m: float = 0.005, backend: str = "torch", blocks: int = 1):
+                 voxel_size_m: float = 0.005, backend: str = "torch", blocks: int = 1,
+                 features: str = "xyz"):
         super().__init__()
+        if features not in FEATURES:
+            raise InvalidInput(f"features must be one of {sorted(FEATURES)}, got {features!r}")
         if num_classes < 2:
             raise InvalidInput(f"num_classes must be ≥ 2 (background + objects), got "
                                f"{num_classes}")
@@ -140,7 +149,9 @@ class PolicyNet(nn.Module):
             raise InvalidInput(f"voxel_size_m must be > 0, got {voxel_size_m}")
         self.num_classes, self.voxel_size_m = int(num_classes), float(voxel_size_m)
         self.widths, self.blocks, self.backend = [int(w) for w in widths], int(blocks), backend
-        self.backbone = SparseUNet(IN_CHANNELS, self.widths, self.blocks, get_backend(backend))
+        self.features = features
+        self.backbone = SparseUNet(FEATURES[features], self.widths, self.blocks,
+                                   get_backend(backend))
         f = self.widths[0]
         self.sem_head = _mlp(f, self.num_classes)
         self.offset_head = _mlp(f, 3)
@@ -155,7 +166,8 @@ class PolicyNet(nn.Module):
 
     def config(self) -> dict:
         return {"num_classes": self.num_classes, "widths": list(self.widths),
-                "voxel_size_m": self.voxel_size_m, "backend": self.backend, "blocks": self.blocks}
+                "voxel_size_m": self.voxel_size_m, "backend": self.backend, "blocks": self.blocks,
+                "features": self.features}
 
     def _device(self) -> torch.device:
         return next(self.parameters()).device
@@ -166,7 +178,7 @@ class PolicyNet(nn.Module):
             raise InvalidInput("forward needs at least one scene")
         dev = self._device()
         clouds = [np.asarray(s, dtype=np.float64) for s in scenes]
-        grids = [voxelize(xyz, self.voxel_size_m) for xyz in clouds]
+        grids = [voxelize(xyz, self.voxel_size_m, self.features) for xyz in clouds]
         coords = np.concatenate([np.c_[np.full(len(g.coords), b), g.coords]
                                  for b, g in enumerate(grids)])
         x = SparseTensor(torch.from_numpy(coords).to(dev),

@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
@@ -72,6 +72,7 @@ class ModelCfg(_Strict):
     blocks: PosInt = 1
     voxel_size_m: PosFloat = 0.005
     backend: str = "torch"
+    features: Literal["xyz", "height"] = "xyz"  # perception.nn.model.FEATURES
 
 
 class AugmentCfg(_Strict):
@@ -389,7 +390,7 @@ def train(config: str | Path | dict, resume: bool = False,
         torch.manual_seed(t.seed)
         classes = cfg.data.net_classes()
         net = PolicyNet(len(classes), cfg.model.widths, cfg.model.voxel_size_m,
-                        cfg.model.backend, cfg.model.blocks)
+                        cfg.model.backend, cfg.model.blocks, cfg.model.features)
         opt = torch.optim.AdamW(net.parameters(), lr=t.lr, weight_decay=t.weight_decay)
         step = 0
         if resume and existing:
