@@ -18,6 +18,13 @@ refuses them; `python -m simulators.library` counts them).
 Split: by the sha256 of the kind's name, EVAL_SHARE of the objects are held out
 (`split_of`): "train" is for training data (simulators.dataset.generate_dataset), "eval"
 for everything else (`cell eval`, every other make_world caller) and is the default.
+
+Large kinds, training only: `lib_NNN_xl` is source object NNN sized by the LARGE_* ranges
+(65–150 mm narrowest width, up to 230 mm high and long: a cereal box, a bowl, a drill),
+in its source's split. A train-split stand-in is one with odds LARGE_SHARE, so that a
+network trained on those scenes meets objects larger than any gripper here holds: a
+network that saw only the graspable sizes took size for objectness and called a real
+frame's bowls and cracker box background (README, "The open-world model").
 """
 
 from __future__ import annotations
@@ -42,6 +49,11 @@ STAND_IN_SHARE = 2 / 3  # of the replaceable unseen objects of a scene, drawn fr
 WIDTH_RANGE_M = (0.03, 0.065)  # narrowest footprint width
 HEIGHT_RANGE_M = (0.02, 0.12)
 MAX_LENGTH_M = 0.12  # longest footprint extent
+LARGE_SUFFIX = "_xl"
+LARGE_SHARE = 0.3  # of the train split's stand-ins
+LARGE_WIDTH_RANGE_M = (0.065, 0.15)
+LARGE_HEIGHT_RANGE_M = (0.03, 0.23)
+LARGE_MAX_LENGTH_M = 0.23
 INFLATE_SHARE = 0.003  # growth of each piece, of the object's largest extent
 _SIMPLIFY_SHARE = 0.2  # the union is simplified where that moves it less than this share of the growth
 _CUBE_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
@@ -57,8 +69,8 @@ def _hash01(text: str) -> float:
 
 def split_of(kind: str) -> str:
     """The split of a library kind: "eval" for EVAL_SHARE of them, else "train"; fixed by
-    the sha256 of the kind's name, so it never changes."""
-    return "eval" if _hash01(kind) < EVAL_SHARE else "train"
+    the sha256 of the kind's name (a large kind's source's), so it never changes."""
+    return "eval" if _hash01(kind.removesuffix(LARGE_SUFFIX)) < EVAL_SHARE else "train"
 
 
 def split_kinds(split: str) -> tuple[str, ...]:
@@ -137,26 +149,32 @@ def _narrowest_width(xy: np.ndarray) -> float:
 
 
 def _scale(kind: str, mesh: TriMesh) -> float:
-    """The kind's scale: its narrowest width drawn from WIDTH_RANGE_M (by the kind's hash),
-    moved into what the height and length ranges allow."""
+    """The kind's scale: its narrowest width drawn from WIDTH_RANGE_M (LARGE_WIDTH_RANGE_M
+    for a large kind) by the kind's hash, moved into what the height and length ranges
+    allow."""
+    large = kind.endswith(LARGE_SUFFIX)
+    widths = LARGE_WIDTH_RANGE_M if large else WIDTH_RANGE_M
+    heights = LARGE_HEIGHT_RANGE_M if large else HEIGHT_RANGE_M
+    max_length = LARGE_MAX_LENGTH_M if large else MAX_LENGTH_M
     v = mesh.vertices
     width, height = _narrowest_width(v[:, :2]), float(v[:, 2].max())
     length = float(np.ptp(v[:, :2], axis=0).max())
-    lo = max(WIDTH_RANGE_M[0] / width, HEIGHT_RANGE_M[0] / height)
-    hi = min(WIDTH_RANGE_M[1] / width, HEIGHT_RANGE_M[1] / height, MAX_LENGTH_M / length)
+    lo = max(widths[0] / width, heights[0] / height)
+    hi = min(widths[1] / width, heights[1] / height, max_length / length)
     if lo > hi:
-        raise UnusableObject(f"no scale fits it to the gripper (narrowest width : height : length "
-                             f"= {width / height:.2f} : 1 : {length / height:.2f})")
-    target = WIDTH_RANGE_M[0] + _hash01(kind + "/scale") * (WIDTH_RANGE_M[1] - WIDTH_RANGE_M[0])
+        raise UnusableObject(f"no scale fits it to the {'large ' if large else 'gripper '}ranges "
+                             f"(narrowest width : height : length = {width / height:.2f} : 1 : "
+                             f"{length / height:.2f})")
+    target = widths[0] + _hash01(kind + "/scale") * (widths[1] - widths[0])
     return float(np.clip(target / width, lo, hi))
 
 
 @lru_cache(maxsize=None)
 def _library_mesh(kind: str) -> TriMesh:
-    folder = kind.removeprefix(LIBRARY_PREFIX)
-    if folder == kind or len(folder) != 3 or not folder.isdigit():
+    folder = kind.removesuffix(LARGE_SUFFIX).removeprefix(LIBRARY_PREFIX)
+    if not kind.startswith(LIBRARY_PREFIX) or len(folder) != 3 or not folder.isdigit():
         raise KeyError(f"unknown library kind {kind!r}: expected {LIBRARY_PREFIX}000 .. "
-                       f"{LIBRARY_PREFIX}{N_SOURCE - 1}")
+                       f"{LIBRARY_PREFIX}{N_SOURCE - 1}, or one of those + {LARGE_SUFFIX!r}")
     pieces = _pieces(_source_dir() / folder / f"{folder}.obj")
     if not pieces or any(len(p) < 4 or not np.isfinite(p).all() for p in pieces):
         raise UnusableObject(f"{kind}: its mesh has empty or non-finite pieces")
@@ -193,6 +211,8 @@ class StandIns:
     def _draw(self) -> str:
         while True:  # the unusable ones (7 % of them) are drawn again
             kind = self._kinds[int(self.rng.integers(len(self._kinds)))]
+            if self.split == "train" and self.rng.random() < LARGE_SHARE:
+                kind += LARGE_SUFFIX
             try:
                 library_shape(kind)
                 return kind

@@ -22,8 +22,10 @@ from simulators.camera_twin import SimCamera
 from simulators.context import SimContext
 from simulators.geometry import (footprint_clearance, is_closed_and_oriented, objects_touching,
                                  signed_volume)
-from simulators.library import (HEIGHT_RANGE_M, LIBRARY_PREFIX, MAX_LENGTH_M, WIDTH_RANGE_M,
-                                UnusableObject, library_shape, split_kinds, split_of)
+from simulators.library import (HEIGHT_RANGE_M, LARGE_HEIGHT_RANGE_M, LARGE_MAX_LENGTH_M,
+                                LARGE_SUFFIX, LARGE_WIDTH_RANGE_M, LIBRARY_PREFIX, MAX_LENGTH_M,
+                                WIDTH_RANGE_M, UnusableObject, library_shape, split_kinds,
+                                split_of)
 from simulators.realism import Realism
 from simulators.scenarios import (PICK_MAX_XY_M, PICK_MIN_XY_M, STACK_SUPPORT_KINDS, UNSEEN_GAP_M,
                                   make_boxes_world, make_world, physical_problems,
@@ -77,6 +79,34 @@ def test_library_shapes_are_closed_graspable_solids(kind):
     # centre of mass) lies inside the convex hull of the vertices on the table.
     foot = ConvexHull(v[v[:, 2] < 1e-7, :2])
     assert np.all(foot.equations[:, 2] < 0.0)  # the origin is inside every edge
+
+
+def _narrowest(v: np.ndarray) -> float:
+    return min(np.ptp(v[:, :2] @ [np.cos(a), np.sin(a)]) for a in np.linspace(0, np.pi, 361))
+
+
+@pytest.mark.parametrize("kind", ["lib_001", "lib_123", "lib_500"])
+def test_a_large_kind_is_its_source_object_grown_into_the_large_ranges(kind):
+    small, large = make_shape(kind), make_shape(kind + LARGE_SUFFIX)
+    v, v0 = large.mesh.vertices, small.mesh.vertices
+    assert large.kind == kind + LARGE_SUFFIX and split_of(large.kind) == split_of(kind)
+    assert is_closed_and_oriented(large.mesh) and signed_volume(large.mesh) > 0.0
+    np.testing.assert_array_equal(large.mesh.triangles, small.mesh.triangles)
+    ratio = v[:, 2].max() / v0[:, 2].max()  # one scale: the same solid, larger
+    np.testing.assert_allclose(v, v0 * ratio, atol=1e-9)
+    assert ratio > 1.0 and v[:, 2].max() <= LARGE_HEIGHT_RANGE_M[1] + 1e-9
+    assert np.ptp(v[:, :2], axis=0).max() <= LARGE_MAX_LENGTH_M + 1e-9
+    assert LARGE_WIDTH_RANGE_M[0] - 1e-3 <= _narrowest(v) <= LARGE_WIDTH_RANGE_M[1] + 1e-9
+
+
+def test_large_kinds_stand_in_in_training_scenes_only():
+    def kinds(split):
+        return [o.kind for s in (2, 3, 5) for seed in range(6)
+                for o in _library_objects(make_world(s, seed, LIBRARY, split=split))]
+    train, held_out = kinds("train"), kinds("eval")
+    assert not any(k.endswith(LARGE_SUFFIX) for k in held_out)
+    large = [k for k in train if k.endswith(LARGE_SUFFIX)]
+    assert 0.1 <= len(large) / len(train) <= 0.5, (len(large), len(train))
 
 
 def test_a_source_object_without_a_valid_solid_is_refused_with_its_reason():

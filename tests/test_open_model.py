@@ -106,3 +106,15 @@ def test_class_agnostic_training_gives_a_checkpoint_the_policy_runs(sets, tmp_pa
         with pytest.raises(InvalidCheckpoint, match=rf"{Path(report['model']).name}.*{method}.*"
                                                     r"class-agnostic"):
             PolicyDetector(net, params, method)
+
+
+def test_the_shipped_open_model_matches_its_card_and_is_class_agnostic():
+    import hashlib
+    import re
+
+    root = Path(__file__).resolve().parents[1] / "models" / "open"
+    digest = hashlib.sha256((root / "policy.pt").read_bytes()).hexdigest()
+    assert re.search(rf"sha256[^\n]*{digest}", (root / "MODEL_CARD.md").read_text()), \
+        "models/open/MODEL_CARD.md sha256 is stale"
+    net = PolicyNet.load(root / "policy.pt")
+    assert net.classes == list(AGNOSTIC_CLASSES) and net.features == "xyz"

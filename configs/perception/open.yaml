@@ -1,7 +1,8 @@
 # PolicyNet training (perception/nn/train.py) on the AiNSTEC "open" sets: the scenarios 1–6
 # mixed (each scene's drawn from its world seed), every realism effect on (library objects
-# of the "train" split), camera pose jitter; the semantic head class-agnostic (background /
-# object), the offset and score heads on every object. One camera only, as the boxes model.
+# of the "train" split, 30 % of them large), camera pose jitter; the semantic head
+# class-agnostic (background / object), the offset and score heads on every object. One
+# camera only, as the boxes model.
 # Reproduce models/open/policy.pt (`make model-open` runs these three):
 #   cell dataset generate --camera ainstec_pro_l_200 --kind open --realism on --jitter --scenes 640 --seed 10000 --workers 2 --out data/open/train
 #   cell dataset generate --camera ainstec_pro_l_200 --kind open --realism on --jitter --scenes 40 --seed 110000 --workers 2 --out data/open/val
@@ -19,6 +20,7 @@ model:
   blocks: 1
   voxel_size_m: 0.005
   backend: torch
+  features: xyz                 # or height: z above the table only (README, "The open-world model")
 augment:
   rotate_z: true
   flip_prob: 0.5
