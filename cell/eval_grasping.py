@@ -52,7 +52,7 @@ def _first_capture_recognition(cfg_path: str, devices, detector, seed: int) -> t
     from simulators.dataset import render_scene
 
     cfg = load_system(cfg_path)
-    P = cfg.perception
+    P = cfg.system.perception
     scene = render_scene(devices.sim.world, capture_rig_of_system(cfg_path), seed,
                          veil_angle_deg=P.veil_angle_deg, veil_min_jump_m=P.veil_min_jump_m)
     area = pick_area_of(cfg)
