@@ -1,6 +1,6 @@
-"""`cell eval grasping`'s figures from episode results (cell.eval_grasping._figures): a
+"""`cell eval grasping`: its figures from episode results (cell.eval_grasping._figures): a
 stacked pair carried into the bin by one attempt, and an object let go over the bin that
-did not come to rest in it."""
+did not come to rest in it; and one episode end to end."""
 
 from __future__ import annotations
 
@@ -37,3 +37,15 @@ def test_an_object_not_at_rest_in_the_bin_is_a_failed_attempt():
     assert f["grasp_success"] == 90.0 and f["clearance"] == 90.0
     assert f["extra_placed"] == 0
     assert f["failure_reasons"] == {"placed: released over the bin, not at rest in it": 1}
+
+
+def test_one_episode_end_to_end_gives_every_figure():
+    """`cell eval grasping`'s whole path on the geometric twin: an episode, the labelled
+    first capture scored for recognition, the figures."""
+    from cell.eval_grasping import eval_grasping
+
+    out = eval_grasping("configs/system2.yaml", 1, 1, 0)
+    assert (out["episodes"], out["physics"], out["method"]) == (1, "geometric", "cdrgp")
+    assert 0 < out["recognition_rate"] <= 100
+    assert out["clearance"] == 100.0 and out["grasp_success"] > 0
+    assert len(out["runs"]) == 1 and out["runs"][0]["placed"] == out["runs"][0]["objects"]
