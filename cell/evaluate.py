@@ -20,6 +20,7 @@ from cell.fanout import map_ordered
 from cell.viz import VizTarget, recording
 from cell.wiring import T_base_cam_of, build_detector, capture_rig_of_system, pick_area_of
 from perception.deproject import frame_to_cloud
+from perception.errors import PerceptionError
 from perception.evaluation import background_instances, evaluate, recognition_rate
 from perception.types import PerceptionParams, PointCloud
 from simulators.realism import Realism
@@ -149,7 +150,14 @@ def bench_perception(cfg_path: Path, method: str | None, n_frames: int, seed: in
         try:
             with progress.bar(n_frames, "bench perception: recording", "frame") as bar:
                 for i, frame in zip(range(n_frames), frames):
-                    _timed_detect(detector, frame, rec_T, rec_area, rec)
+                    try:
+                        _timed_detect(detector, frame, rec_T, rec_area, rec)
+                    except PerceptionError as exc:  # a bench times what perception accepts
+                        raise ValueError(
+                            f"{recording}: frame {i}: perception refuses it ({exc}); time "
+                            f"frames of one camera pose, posed by their own system file "
+                            f"(--recording-config, `cell calibrate-table` writes one), or "
+                            f"fewer of them (--frames)") from None
                     bar.update()
         finally:
             frames.close()

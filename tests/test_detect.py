@@ -176,3 +176,17 @@ def test_bench_perception_times_a_recording_beside_the_twin_frames(recording, ca
     rc = main(["bench", "perception", "--camera", SYSTEM2, "--frames", "1", "--recording",
                str(recording / "nothing")])
     assert rc == EXIT_FAILED and "not a recording" in capsys.readouterr().err
+
+
+def test_bench_perception_names_a_recorded_frame_perception_refuses(recording, tmp_path, capsys):
+    """A frame of another pose (here: no returns) is a one-line error with its index and
+    exit 1, not a traceback."""
+    rec = tmp_path / "rec"
+    shutil.copytree(recording, rec)
+    meta = json.loads((rec / "meta.json").read_text())
+    Image.fromarray(np.zeros((720, 1280), np.uint16)).save(rec / meta["frames"][1]["depth"])
+    rc = main(["bench", "perception", "--camera", SYSTEM2, "--frames", "2", "--recording",
+               str(rec)])
+    err = capsys.readouterr().err
+    assert rc == EXIT_FAILED and f"{rec}: frame 1: perception refuses it" in err
+    assert "Traceback" not in err and "--recording-config" in err
