@@ -82,6 +82,16 @@ def veil_pixels(depth_m: np.ndarray, K: np.ndarray, min_angle_rad: float,
     return veil
 
 
+def drop_veils(depth_m: np.ndarray, K: np.ndarray, veil_angle_deg: float,
+               veil_min_jump_m: float) -> np.ndarray:
+    """`depth_m` with the veil pixels (veil_pixels) set to 0, no return; unchanged when
+    veil_angle_deg is 0 (PerceptionParams.veil_angle_deg: off)."""
+    if veil_angle_deg <= 0:
+        return depth_m
+    return np.where(veil_pixels(depth_m, K, np.radians(veil_angle_deg), veil_min_jump_m),
+                    0.0, depth_m)
+
+
 def camera_to_base(p_cam: np.ndarray, R: np.ndarray, T: np.ndarray) -> np.ndarray:
     """Paper eq. 3 for column vectors: p_base = R p_cam + T.
 
@@ -145,10 +155,8 @@ def frame_to_cloud(depth_m: np.ndarray, K: np.ndarray, T_base_cam: np.ndarray,
     point."""
     check_frame(depth_m, T_base_cam, color, size_px)
     T_base_cam = np.asarray(T_base_cam, dtype=float)
-    if veil_angle_deg > 0:
-        depth_m = np.where(veil_pixels(depth_m, K, np.radians(veil_angle_deg), veil_min_jump_m),
-                           0.0, depth_m)
-    p_cam, pixel_index = depth_to_points_cam(depth_m, K)
+    p_cam, pixel_index = depth_to_points_cam(
+        drop_veils(depth_m, K, veil_angle_deg, veil_min_jump_m), K)
     p_base = camera_to_base(p_cam, T_base_cam[:3, :3], T_base_cam[:3, 3])
     rgb = None if color is None else np.asarray(color).reshape(-1, 3)[pixel_index]
     return PointCloud(p_base=p_base, rgb=rgb, pixel_index=pixel_index)

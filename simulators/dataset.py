@@ -24,7 +24,7 @@ from perception.baseline import group_means, crop_to_box, voxel_downsample
 from perception.dataset import (BACKGROUND_CLASS, BACKGROUND_INSTANCE, BOXES_KIND, CLASSES, FORMAT,
                                 OPEN_KIND, UNSEEN_LABEL, open_scenario, save_meta, save_scene,
                                 scene_path)
-from perception.deproject import camera_to_base, depth_to_points_cam, veil_pixels
+from perception.deproject import camera_to_base, depth_to_points_cam, drop_veils
 from simulators.camera_twin import BACKGROUND_LABEL, SimCamera
 from simulators.context import SimContext
 from simulators.realism import Realism
@@ -107,7 +107,7 @@ def render_scene(world: World, rig: CaptureRig, seed: int,
     """One scene's arrays (contract format) from a capture of `world` with noise seeded by
     `seed` (and the sensor artefacts when world.realism has them on); `T_base_cam`
     overrides the rig's pose (jitter); with `veil_angle_deg` > 0 the veil pixels carry no
-    point (perception.deproject.veil_pixels, as the cell's deprojection drops them).
+    point (perception.deproject.drop_veils, as the cell's deprojection drops them).
 
     A voxel's instance is the object id most of its points hit (ties go to the lower id,
     background first); its semantic class is that instance's class, so the two never disagree."""
@@ -118,11 +118,9 @@ def render_scene(world: World, rig: CaptureRig, seed: int,
     # depends on its world seed only, not on its place in a set.
     with SimCamera(rig.camera, T, {}, SimContext(world, seed=seed)) as camera:
         frame, labels = camera.capture_with_labels()
-    depth = frame.depth_m
-    if veil_angle_deg > 0:
-        depth = np.where(veil_pixels(depth, frame.intrinsics.K, np.radians(veil_angle_deg),
-                                     veil_min_jump_m), 0.0, depth)
-    p_cam, pixel = depth_to_points_cam(depth, frame.intrinsics.K)
+    K = frame.intrinsics.K
+    p_cam, pixel = depth_to_points_cam(
+        drop_veils(frame.depth_m, K, veil_angle_deg, veil_min_jump_m), K)
     p_base = camera_to_base(p_cam, T[:3, :3], T[:3, 3])
     crop = crop_to_box(p_base, rig.pick_min_m, rig.pick_max_m)
     if len(crop) == 0:

@@ -170,16 +170,22 @@ def _scale(kind: str, mesh: TriMesh) -> float:
 
 
 @lru_cache(maxsize=None)
+def _resting_solid(folder: str) -> TriMesh:
+    """Source object `folder`'s solid at rest, unscaled: built once for its two sizes."""
+    pieces = _pieces(_source_dir() / folder / f"{folder}.obj")
+    if not pieces or any(len(p) < 4 or not np.isfinite(p).all() for p in pieces):
+        raise UnusableObject("its mesh has empty or non-finite pieces")
+    return _resting(_solid(pieces))
+
+
+@lru_cache(maxsize=None)
 def _library_mesh(kind: str) -> TriMesh:
     folder = kind.removesuffix(LARGE_SUFFIX).removeprefix(LIBRARY_PREFIX)
     if not kind.startswith(LIBRARY_PREFIX) or len(folder) != 3 or not folder.isdigit():
         raise KeyError(f"unknown library kind {kind!r}: expected {LIBRARY_PREFIX}000 .. "
                        f"{LIBRARY_PREFIX}{N_SOURCE - 1}, or one of those + {LARGE_SUFFIX!r}")
-    pieces = _pieces(_source_dir() / folder / f"{folder}.obj")
-    if not pieces or any(len(p) < 4 or not np.isfinite(p).all() for p in pieces):
-        raise UnusableObject(f"{kind}: its mesh has empty or non-finite pieces")
     try:
-        mesh = _resting(_solid(pieces))
+        mesh = _resting_solid(folder)
         return TriMesh(mesh.vertices * _scale(kind, mesh), mesh.triangles)
     except UnusableObject as exc:
         raise UnusableObject(f"{kind}: {exc}") from None

@@ -24,11 +24,12 @@ from perception.nn.unet import SparseUNet
 
 CHECKPOINT_FORMAT = "cdrgp-policynet-v1"
 # Input per voxel (`features`), in decimetres so the pick area spans O(1) values: "xyz",
-# centroid x, y about the scene centre and z above the table level (the boxes model);
+# centroid x, y about the scene centre and z above the table level (both shipped models);
 # "height", z above the table level only, so nothing tells the net where in the scene a
-# voxel lies (the open model: with x, y it learnt that the pick area's edges, where its
+# voxel lies (with x, y the open models learnt that the pick area's edges, where their
 # training scenes put base plates and cables, are background, and called objects near
-# the edges of a real frame's larger pick area background). Geometry only: the paper
+# the edges of a real frame's larger pick area background; README, "The open-world
+# model": trained once with "height", not shipped). Geometry only: the paper
 # makes rgb optional, and leaving it out keeps the net blind to camera colour differences.
 FEATURES = {"xyz": 3, "height": 1}  # → input channels
 FEATURE_UNIT_M = 0.1
