@@ -9,9 +9,9 @@ import torch
 
 from perception.dataset import CLASSES, DatasetError, FORMAT, save_meta, save_scene, scene_path
 from perception.errors import InvalidInput
-from perception.nn.model import NetPrediction, PolicyNet
-from perception.nn.train import (TRAINING_CAMERA, SceneSet, best_iou, evaluate, load_config,
-                                 open_set, train)
+from perception.nn.model import FEATURE_UNIT_M, NetPrediction, PolicyNet, voxelize
+from perception.nn.train import (TRAINING_CAMERA, AugmentCfg, Scene, SceneSet, augment, best_iou,
+                                 evaluate, load_config, open_set, train)
 from tests.conftest import CONFIGS
 from tests.test_policy_net import tabletop_points
 
@@ -137,3 +137,32 @@ def test_proposal_iou_with_the_best_instance():
     instance = np.array([-1, -1, 3, 3, 3, 3, 5, 5])
     iou = best_iou([np.array([2, 3, 4, 5]), np.array([2, 3, 6, 7]), np.array([0, 1])], instance)
     np.testing.assert_allclose(iou, [1.0, 0.5, 0.0])
+
+
+def test_crop_and_centre_shift_augmentation():
+    """crop_prob/crop_margin_m cut a scene to a smaller box, labels kept with their points;
+    centre_shift_m moves the point the x, y features are taken about, by at most that much
+    (voxelize: features shift by −shift/FEATURE_UNIT_M, z untouched). Both off (the
+    defaults): the scene keeps every point and draws as it did without the knobs."""
+    xyz, obj = tabletop_points(seed=3)
+    scene = Scene(xyz, np.where(obj == 0, 1, 0), np.where(obj == 0, 7, -1))
+    off = AugmentCfg()
+    a, b = augment(scene, np.random.default_rng(5), off), augment(scene, np.random.default_rng(5), off)
+    assert a.centre_shift_m is None and len(a.xyz) == len(xyz)
+    np.testing.assert_array_equal(a.xyz, b.xyz)
+    cut = AugmentCfg(crop_prob=1.0, crop_margin_m=0.03, centre_shift_m=0.15, rotate_z=False,
+                     flip_prob=0.0, scale=0.0, jitter_m=0.0)
+    c = augment(scene, np.random.default_rng(5), cut)
+    # Every point inside the kept points' box is inside the cut box, so kept.
+    lo, hi = c.xyz[:, :2].min(axis=0) - 1e-9, c.xyz[:, :2].max(axis=0) + 1e-9
+    kept = np.all((xyz[:, :2] >= lo) & (xyz[:, :2] <= hi), axis=1)
+    assert 0 < len(c.xyz) < len(xyz)
+    np.testing.assert_allclose(c.xyz, xyz[kept], atol=1e-12)
+    np.testing.assert_array_equal(c.instance, scene.instance[kept])
+    np.testing.assert_array_equal(c.semantic, scene.semantic[kept])
+    assert 0 < np.linalg.norm(c.centre_shift_m) <= 0.15
+    plain, moved = voxelize(c.xyz, 0.005), voxelize(c.xyz, 0.005, "xyz", c.centre_shift_m)
+    np.testing.assert_allclose(plain.feats[:, :2] - moved.feats[:, :2],
+                               np.broadcast_to(c.centre_shift_m / FEATURE_UNIT_M, (len(plain.feats), 2)),
+                               atol=1e-5)
+    np.testing.assert_array_equal(plain.feats[:, 2], moved.feats[:, 2])

@@ -66,8 +66,10 @@ def table_level(z: np.ndarray, voxel_size_m: float) -> float:
     return float(z[np.abs(z - peak) <= voxel_size_m / 2].mean())
 
 
-def voxelize(xyz: np.ndarray, voxel_size_m: float, features: str = "xyz") -> VoxelGrid:
-    """Voxel grid of a scene, with the table level mid-voxel.
+def voxelize(xyz: np.ndarray, voxel_size_m: float, features: str = "xyz",
+             centre_shift_m: np.ndarray | None = None) -> VoxelGrid:
+    """Voxel grid of a scene, with the table level mid-voxel; x, y features are taken about
+    the voxels' mean x, y moved by `centre_shift_m` (training augmentation; None: not moved).
 
     baseline.voxel_downsample anchors its grid at the points' minimum, which is wherever
     the noise puts it; here the z origin is half a voxel below the table level, because a
@@ -88,6 +90,8 @@ def voxelize(xyz: np.ndarray, voxel_size_m: float, features: str = "xyz") -> Vox
                          for i in range(3)], axis=1)
     # Centre on the voxels, not the points: a denser camera must not move the centre.
     centre = np.array([*centroid[:, :2].mean(axis=0), z_table])
+    if centre_shift_m is not None:
+        centre[:2] += centre_shift_m
     feats = ((centroid - centre) / FEATURE_UNIT_M).astype(np.float32)
     if features == "height":
         feats = np.ascontiguousarray(feats[:, 2:])
@@ -173,13 +177,17 @@ class PolicyNet(nn.Module):
     def _device(self) -> torch.device:
         return next(self.parameters()).device
 
-    def forward(self, scenes: Sequence[np.ndarray]) -> list[SceneOutput]:
-        """Scenes (N_i, 3) float, run as one batch (batch index = scene position)."""
+    def forward(self, scenes: Sequence[np.ndarray],
+                centre_shifts_m: Sequence[np.ndarray | None] | None = None) -> list[SceneOutput]:
+        """Scenes (N_i, 3) float, run as one batch (batch index = scene position);
+        `centre_shifts_m`: per scene, voxelize's centre_shift_m (training augmentation)."""
         if not scenes:
             raise InvalidInput("forward needs at least one scene")
         dev = self._device()
         clouds = [np.asarray(s, dtype=np.float64) for s in scenes]
-        grids = [voxelize(xyz, self.voxel_size_m, self.features) for xyz in clouds]
+        shifts = centre_shifts_m or [None] * len(clouds)
+        grids = [voxelize(xyz, self.voxel_size_m, self.features, shift)
+                 for xyz, shift in zip(clouds, shifts)]
         coords = np.concatenate([np.c_[np.full(len(g.coords), b), g.coords]
                                  for b, g in enumerate(grids)])
         x = SparseTensor(torch.from_numpy(coords).to(dev),

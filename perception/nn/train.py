@@ -2,7 +2,8 @@
 rectangular blocks of one camera, then transfers it without retraining), or with
 `data.class_agnostic` on the "open" sets (configs/perception/open.yaml: background / object).
 
-One step: `batch_scenes` scenes, augmented (rotation about z, flip, scale, jitter) → UNet →
+One step: `batch_scenes` scenes, augmented (crop, rotation about z, flip, scale, jitter,
+feature-centre shift) → UNet →
 semantic CE + offset L1 + direction loss (PointGroup), and from `score.start_step` on
 ScoreNet BCE on proposals clustered from the predicted foreground (eq. 1–2) in the
 original and the offset-shifted coordinates. Randomness of step s comes from the
@@ -80,6 +81,12 @@ class AugmentCfg(_Strict):
     flip_prob: Fraction = 0.5  # mirror x (with the rotation: every mirror image)
     scale: Annotated[float, Field(ge=0, lt=0.5)] = 0.05  # uniform in [1 − scale, 1 + scale]
     jitter_m: NonNeg = 0.001  # Gaussian σ per point and axis
+    # A real pick area can be larger than the twins' crop and hold objects at its edge; the
+    # twins' scenes never have objects within ~7 cm of the crop's edge. With these the net
+    # cannot learn "near the crop's edge, or far from its centre = background":
+    crop_prob: Fraction = 0.0  # odds that a scene is cut to a smaller box (objects cut too)
+    crop_margin_m: NonNeg = 0.0  # each side of that box moves in by up to this
+    centre_shift_m: NonNeg = 0.0  # x, y features taken about a point up to this off the centre
 
 
 class LossCfg(_Strict):
@@ -147,6 +154,7 @@ class Scene:
     xyz: np.ndarray  # (N, 3) float64
     semantic: np.ndarray  # (N,) int64
     instance: np.ndarray  # (N,) int64, BACKGROUND_INSTANCE for the background
+    centre_shift_m: np.ndarray | None = None  # (2,) of the x, y features (augmentation)
 
 
 @dataclass
@@ -183,8 +191,17 @@ def open_set(directory: str | Path, classes: list[str], class_agnostic: bool = F
     return SceneSet(Path(directory), meta["n_scenes"], class_agnostic)
 
 
-def augment(xyz: np.ndarray, rng: np.random.Generator, cfg: AugmentCfg) -> np.ndarray:
-    """Random rotation about z, mirror, scale (about the scene centre) and jitter."""
+def augment(scene: Scene, rng: np.random.Generator, cfg: AugmentCfg) -> Scene:
+    """Random crop, rotation about z, mirror, scale (about the scene centre), jitter and
+    feature-centre shift. Draws nothing for an effect that is off (crop_prob or
+    centre_shift_m 0), so turning one on leaves the others' draws as they were before."""
+    xyz, semantic, instance = scene.xyz, scene.semantic, scene.instance
+    if cfg.crop_prob > 0 and rng.random() < cfg.crop_prob:
+        lo = xyz[:, :2].min(axis=0) + rng.uniform(0.0, cfg.crop_margin_m, size=2)
+        hi = xyz[:, :2].max(axis=0) - rng.uniform(0.0, cfg.crop_margin_m, size=2)
+        keep = np.all((xyz[:, :2] >= lo) & (xyz[:, :2] <= hi), axis=1)
+        if np.count_nonzero(keep) >= len(xyz) // 4:  # a margin too large for this scene: no cut
+            xyz, semantic, instance = xyz[keep], semantic[keep], instance[keep]
     centre = xyz.mean(axis=0)
     angle = rng.uniform(0.0, 2 * math.pi) if cfg.rotate_z else 0.0
     c, s = math.cos(angle), math.sin(angle)
@@ -192,7 +209,12 @@ def augment(xyz: np.ndarray, rng: np.random.Generator, cfg: AugmentCfg) -> np.nd
     if rng.random() < cfg.flip_prob:
         m = m @ np.diag([-1.0, 1.0, 1.0])
     m = m * rng.uniform(1.0 - cfg.scale, 1.0 + cfg.scale)
-    return (xyz - centre) @ m.T + centre + rng.normal(0.0, cfg.jitter_m, size=xyz.shape)
+    xyz = (xyz - centre) @ m.T + centre + rng.normal(0.0, cfg.jitter_m, size=xyz.shape)
+    shift = None
+    if cfg.centre_shift_m > 0:
+        r, a = cfg.centre_shift_m * math.sqrt(rng.random()), rng.uniform(0.0, 2 * math.pi)
+        shift = np.array([r * math.cos(a), r * math.sin(a)])  # uniform in the disc
+    return Scene(xyz, semantic, instance, shift)
 
 
 def instance_centres(xyz: np.ndarray, instance: np.ndarray) -> np.ndarray:
@@ -328,7 +350,7 @@ class _Losses:
 
 def _step_losses(net: PolicyNet, scenes: list[Scene], cfg: Config,
                  rng: np.random.Generator, step: int) -> dict[str, torch.Tensor]:
-    outs = net([s.xyz for s in scenes])
+    outs = net([s.xyz for s in scenes], [s.centre_shift_m for s in scenes])
     dev = outs[0].sem_logits.device
     labels = torch.from_numpy(np.concatenate([s.semantic for s in scenes])).to(dev)
     centres = np.concatenate([instance_centres(s.xyz, s.instance) for s in scenes])
@@ -428,7 +450,7 @@ def train(config: str | Path | dict, resume: bool = False,
             scenes = []
             for i in batch_indices(t.seed, step, train_set.n_scenes, t.batch_scenes):
                 s = train_set.scene(i)
-                scenes.append(Scene(augment(s.xyz, rng, cfg.augment), s.semantic, s.instance))
+                scenes.append(augment(s, rng, cfg.augment))
             for group in opt.param_groups:
                 group["lr"] = lr_at(step, total, t)
             parts = _step_losses(net, scenes, cfg, rng, step)
