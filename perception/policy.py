@@ -130,7 +130,11 @@ class PolicyDetector(TablePlaneMemory):
         lap("table")
         proposals = self._proposals(voxels, sem_prob, offset_m, fg, rgb)
         lap("clustering")
-        instances = self._scored(pred, proposals, len(voxels), p, idx_crop, voxel_of_point)
+        lo, hi = (np.asarray(a, dtype=float)[:2] for a in (workspace_min_m, workspace_max_m))
+        d = self.params.voxel_size_m
+        at_side = np.any((voxels[:, :2] - lo < d) | (hi - voxels[:, :2] < d), axis=1)
+        instances = self._scored(pred, proposals, len(voxels), p, idx_crop, voxel_of_point,
+                                 at_side)
         self._remember_scene(voxels, voxel_of_point, idx_crop, len(p), instances)
         lap("scoring")
         timings["total"] = sum(timings.values())
@@ -199,8 +203,11 @@ class PolicyDetector(TablePlaneMemory):
         return refine_plane(bg_points[::math.ceil(len(bg_points) / REFINE_SAMPLE)], plane, d)
 
     def _scored(self, pred: Any, proposals: list[np.ndarray], n_voxels: int, p: np.ndarray,
-                idx_crop: np.ndarray, voxel_of_point: np.ndarray) -> list[Instance]:
-        """S_f from the network, SC by eq. 5, instances best first (ids in that order)."""
+                idx_crop: np.ndarray, voxel_of_point: np.ndarray,
+                at_side: np.ndarray) -> list[Instance]:
+        """S_f from the network, SC by eq. 5 (−1 for a proposal cut by a side of the pick
+        area: `at_side` marks the voxels within one voxel of one), instances best first
+        (ids in that order)."""
         if not proposals:
             return []
         s_f = np.clip(np.asarray(self.net.score_proposals(pred, proposals), dtype=float), 0, 1)
@@ -223,7 +230,9 @@ class PolicyDetector(TablePlaneMemory):
             point_idx = np.sort(idx_crop[order[np.repeat(starts[vox], lengths) + within]])
             pts = p[point_idx]
             h_m = height_score(pts, self._plane, P.height_ref_m)
-            sc = scorenet_ddagger(len(point_idx), float(s_f[k]), h_m, P.n_theta, P.alpha)
+            cut = 0 < P.side_cut_voxels <= np.count_nonzero(at_side[vox])
+            sc = -1.0 if cut else scorenet_ddagger(len(point_idx), float(s_f[k]), h_m,
+                                                   P.n_theta, P.alpha)
             scored.append((sc, point_idx, pts.mean(axis=0), float(s_f[k]), h_m))
         scored.sort(key=lambda r: -r[0])
         return [Instance(instance_id=i, point_idx=idx, center_base=c, score=sc, s_f=sf, h_m=h,

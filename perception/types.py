@@ -53,7 +53,8 @@ class TablePlane:
 class Instance:
     """One detected object proposal.
 
-    `score` is SC of paper eq. 5 (−1 when the proposal has fewer than N_θ points);
+    `score` is SC of paper eq. 5 (−1 when the proposal has fewer than N_θ points, or is
+    cut by a side of the pick area: PerceptionParams.side_cut_voxels);
     `s_f` the proposal score, `h_m` the normalised mean height (both in [0, 1])."""
 
     instance_id: int
@@ -155,6 +156,11 @@ class PerceptionParams:
     # (objects printed in several colours would be cut along their print).
     contact_colour_tol: float = 0.05
     contact_min_part_points: int = 15  # smaller parts join their neighbour after the merge
+    # An instance with at least this many voxels within one voxel of a side of the pick
+    # area's box is cut by it: partly outside, so its centre and grasp are wrong, and most
+    # often structure beyond the area (a box, a plate, a cable). Its SC is −1, as a
+    # fragment's (policy methods). 0: no such check.
+    side_cut_voxels: int = 3
     # --- Grasp planning on the observed scene (perception.grasp_planner). Choosing among
     # instances with a feasible grasp: "sc_order" (Alg. 1's SC order) or "combined"
     # (SC × grasp quality); GRASP_SELECTIONS.

@@ -45,7 +45,7 @@ class GroundTruthNet:
     a proposal with its best-overlapping ground-truth instance (what a ScoreNet learns)."""
 
     def __init__(self, scene: dict, offset_sigma_m: float = 0.007, seed: int = 0,
-                 all_foreground: bool = False) -> None:
+                 all_foreground: bool = False, max_query_m: float = 1e-5) -> None:
         self.xyz = scene["xyz"].astype(float)
         self.semantic = np.where(scene["semantic"] == UNSEEN_LABEL, 1, scene["semantic"])
         self.instance = scene["instance"].astype(np.int64)
@@ -56,11 +56,12 @@ class GroundTruthNet:
         self.centre = {i: self.xyz[self.instance == i].mean(axis=0) for i in ids}
         self.sigma, self.rng = offset_sigma_m, np.random.default_rng(seed)
         self.calls = 0
+        self.max_query_m = max_query_m  # larger: the detector crops to another box
 
     def predict(self, xyz: np.ndarray) -> FakePrediction:
         self.calls += 1
         dist, j = self.tree.query(xyz)
-        assert dist.max() < 1e-5, "the detector must query the scene's own voxel centroids"
+        assert dist.max() < self.max_query_m, "the detector must query the scene's own voxel centroids"
         m = len(CLASSES)
         sem_prob = np.full((len(xyz), m), 0.2 / (m - 1), dtype=np.float32)
         sem_prob[np.arange(len(xyz)), self.semantic[j]] = 0.8
@@ -152,6 +153,31 @@ def test_every_method_gives_valid_instances(method):
     # Near-perfect offsets make the closed-set methods (shifted coordinates) exact.
     if method.startswith("closed"):
         assert _ap50(instances, point_label) >= 0.9
+
+
+def test_an_instance_cut_by_a_side_of_the_pick_area_scores_minus_one():
+    """side_cut_voxels: a pick area whose x max runs through one block (and no other) makes
+    that block's instance SC −1, a grasp the cell never tries; every other block keeps
+    its SC of eq. 5. With the check off (0) the cut block is scored as any other."""
+    cloud, point_label, scene, rig = capture(1, 1, 0)
+    world = make_world(1, 0)
+    spans = {o.obj_id: (o.vertices_base()[:, 0].min(), o.vertices_base()[:, 0].max())
+             for o in world.objects}
+    cut_id, x_cut = next((i, (lo + hi) / 2) for i, (lo, hi) in spans.items()
+                         if sum(a < (lo + hi) / 2 < b for a, b in spans.values()) == 1)
+    pick_max = np.array([x_cut, *rig.pick_max_m[1:]])
+    net = GroundTruthNet(scene, max_query_m=PARAMS.voxel_size_m)
+    scores = {}
+    for n in (PARAMS.side_cut_voxels, 0):
+        det = PolicyDetector(net, dataclasses.replace(PARAMS, side_cut_voxels=n), "cdrgp")
+        for inst in det.detect(cloud, rig.pick_min_m, pick_max):
+            ids, counts = np.unique(point_label[inst.point_idx], return_counts=True)
+            if inst.n_points >= PARAMS.n_theta:
+                scores.setdefault(n, {})[int(ids[counts.argmax()])] = inst.score
+    on, off = scores[PARAMS.side_cut_voxels], scores[0]
+    assert PARAMS.side_cut_voxels > 0 and on[cut_id] == -1.0 and off[cut_id] > 0.0
+    inside = [i for i, (lo, hi) in spans.items() if hi < x_cut]
+    assert inside and all(on[i] == off[i] > 0.0 for i in inside)
 
 
 def test_background_only_cloud_gives_no_instances_but_a_table():
