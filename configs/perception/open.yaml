@@ -26,6 +26,12 @@ augment:
   flip_prob: 0.5
   scale: 0.05
   jitter_m: 0.001
+  # Against the position cue (README, "The open-world model"): half the scenes cut to a box
+  # up to 12 cm smaller on each side, so objects reach the crop's edge, and x, y taken about
+  # a point up to 15 cm off the centre, so a larger real pick area is no longer "far out".
+  crop_prob: 0.5
+  crop_margin_m: 0.12
+  centre_shift_m: 0.15
 loss:
   semantic: 1.0
   offset_l1: 1.0
@@ -39,7 +45,7 @@ score:
   max_proposals: 64
 train:
   seed: 0
-  epochs: 12.5                  # 4000 steps of batch 2 over 640 scenes: ~30 min alone on 2 cores
+  epochs: 12.5                  # 4000 steps of batch 2 over 640 scenes: ~19 min alone on 2 cores
   batch_scenes: 2
   lr: 0.002
   lr_final_fraction: 0.05
