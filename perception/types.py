@@ -157,10 +157,12 @@ class PerceptionParams:
     contact_colour_tol: float = 0.05
     contact_min_part_points: int = 15  # smaller parts join their neighbour after the merge
     # An instance with at least this many voxels within one voxel of a side of the pick
-    # area's box is cut by it: partly outside, so its centre and grasp are wrong, and most
-    # often structure beyond the area (a box, a plate, a cable). Its SC is −1, as a
-    # fragment's (policy methods). 0: no such check.
-    side_cut_voxels: int = 3
+    # area's box is cut by it: partly outside, so its centre and grasp are those of a part,
+    # and on realistic scenes most often structure beyond the area (a box, a plate, a
+    # cable). Its SC is −1, as a fragment's (policy methods). 0 (the default): no such
+    # check, because an object that falls or rolls across a side is then left (README,
+    # "Instances cut by a side of the pick area": 3 for a real cell).
+    side_cut_voxels: int = 0
     # --- Grasp planning on the observed scene (perception.grasp_planner). Choosing among
     # instances with a feasible grasp: "sc_order" (Alg. 1's SC order) or "combined"
     # (SC × grasp quality); GRASP_SELECTIONS.

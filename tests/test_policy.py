@@ -156,9 +156,10 @@ def test_every_method_gives_valid_instances(method):
 
 
 def test_an_instance_cut_by_a_side_of_the_pick_area_scores_minus_one():
-    """side_cut_voxels: a pick area whose x max runs through one block (and no other) makes
-    that block's instance SC −1, a grasp the cell never tries; every other block keeps
-    its SC of eq. 5. With the check off (0) the cut block is scored as any other."""
+    """side_cut_voxels = 3: a pick area whose x max runs through one block (and no other)
+    makes that block's instance SC −1, a grasp the cell never tries; every other block
+    keeps its SC of eq. 5. With the check off (0, the default) the cut block is scored as
+    any other."""
     cloud, point_label, scene, rig = capture(1, 1, 0)
     world = make_world(1, 0)
     spans = {o.obj_id: (o.vertices_base()[:, 0].min(), o.vertices_base()[:, 0].max())
@@ -168,14 +169,15 @@ def test_an_instance_cut_by_a_side_of_the_pick_area_scores_minus_one():
     pick_max = np.array([x_cut, *rig.pick_max_m[1:]])
     net = GroundTruthNet(scene, max_query_m=PARAMS.voxel_size_m)
     scores = {}
-    for n in (PARAMS.side_cut_voxels, 0):
+    for n in (3, 0):
         det = PolicyDetector(net, dataclasses.replace(PARAMS, side_cut_voxels=n), "cdrgp")
         for inst in det.detect(cloud, rig.pick_min_m, pick_max):
             ids, counts = np.unique(point_label[inst.point_idx], return_counts=True)
             if inst.n_points >= PARAMS.n_theta:
                 scores.setdefault(n, {})[int(ids[counts.argmax()])] = inst.score
-    on, off = scores[PARAMS.side_cut_voxels], scores[0]
-    assert PARAMS.side_cut_voxels > 0 and on[cut_id] == -1.0 and off[cut_id] > 0.0
+    on, off = scores[3], scores[0]
+    assert PARAMS.side_cut_voxels == 0  # off by default (whole cells: README)
+    assert on[cut_id] == -1.0 and off[cut_id] > 0.0
     inside = [i for i, (lo, hi) in spans.items() if hi < x_cut]
     assert inside and all(on[i] == off[i] > 0.0 for i in inside)
 
