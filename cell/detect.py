@@ -116,7 +116,8 @@ class FrameDetector:
                            "grasp": round((t3 - t2) * 1e3, 1), "total": round((t3 - t0) * 1e3, 1)},
             "instances": [{"id": i.instance_id, "center_m": np.round(i.center_base, 4).tolist(),
                            "sc": round(float(i.score), 4), "s_f": round(float(i.s_f), 4),
-                           "h_m": round(float(i.h_m), 4), "n_points": int(i.n_points)}
+                           "h_m": round(float(i.h_m), 4), "n_points": int(i.n_points),
+                           "cut_by_side": bool(i.cut_by_side)}
                           for i in instances],
             "grasp": None if grasp is None else _grasp_json(grasp),
         }

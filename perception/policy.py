@@ -233,7 +233,8 @@ class PolicyDetector(TablePlaneMemory):
             cut = 0 < P.side_cut_voxels <= np.count_nonzero(at_side[vox])
             sc = -1.0 if cut else scorenet_ddagger(len(point_idx), float(s_f[k]), h_m,
                                                    P.n_theta, P.alpha)
-            scored.append((sc, point_idx, pts.mean(axis=0), float(s_f[k]), h_m))
+            scored.append((sc, point_idx, pts.mean(axis=0), float(s_f[k]), h_m, cut))
         scored.sort(key=lambda r: -r[0])
         return [Instance(instance_id=i, point_idx=idx, center_base=c, score=sc, s_f=sf, h_m=h,
-                         n_points=len(idx)) for i, (sc, idx, c, sf, h) in enumerate(scored)]
+                         n_points=len(idx), cut_by_side=cut)
+                for i, (sc, idx, c, sf, h, cut) in enumerate(scored)]

@@ -64,6 +64,7 @@ class Instance:
     s_f: float
     h_m: float
     n_points: int
+    cut_by_side: bool = False  # reaches a side of the pick area (side_cut_voxels): SC −1
 
 
 GRASP_SELECTIONS = ("sc_order", "combined")  # PerceptionParams.grasp_selection

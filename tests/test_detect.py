@@ -58,6 +58,7 @@ def test_labels_overlay_top_view_and_a_json_row_per_frame(folder_run, recording)
         for inst in row["instances"]:  # one pixel per cloud point of the instance
             assert np.count_nonzero(labels == inst["id"]) == inst["n_points"]
             assert -1 <= inst["sc"] <= 1 and len(inst["center_m"]) == 3
+            assert inst["cut_by_side"] is False  # side_cut_voxels is off by default
         # every block of the scene found, and the chosen grasp on one scoring >= C_theta
         assert sum(i["sc"] >= 0.5 for i in row["instances"]) == n_objects
         chosen = row["grasp"]["instance"]

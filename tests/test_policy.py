@@ -175,6 +175,7 @@ def test_an_instance_cut_by_a_side_of_the_pick_area_scores_minus_one():
             ids, counts = np.unique(point_label[inst.point_idx], return_counts=True)
             if inst.n_points >= PARAMS.n_theta:
                 scores.setdefault(n, {})[int(ids[counts.argmax()])] = inst.score
+                assert inst.cut_by_side == (n > 0 and inst.score == -1.0)
     on, off = scores[3], scores[0]
     assert PARAMS.side_cut_voxels == 0  # off by default (whole cells: README)
     assert on[cut_id] == -1.0 and off[cut_id] > 0.0
