@@ -48,7 +48,7 @@ from perception.deproject import frame_to_cloud
 from perception.errors import PerceptionError
 from perception.grasp_planner import (FailedGrasp, GraspPlan, GripperGeometry, plan_grasps,
                                       observed_scene)
-from perception.scoring import grasp_order
+from perception.scoring import grasp_order, nothing_to_grasp
 from perception.types import (Detector, GraspCandidate, Instance, PerceptionParams, PointCloud,
                               SceneCloud)
 
@@ -751,7 +751,7 @@ class CellController:
         self._go_home_if_away()  # the last retreat may have skipped home (overlapped capture)
         gone = self.given_up_spots()
         if not ranked:
-            self.end_reason = f"no instance scores >= C_theta={s.perception.c_theta}"
+            self.end_reason = nothing_to_grasp(self.instances, s.perception.c_theta)
         else:
             self.end_reason = (f"no graspable instance left: none of the {len(ranked)} "
                                f"instance(s) with SC >= C_theta={s.perception.c_theta} has a "

@@ -43,7 +43,7 @@ from motion.safety import SafetyLimits
 from perception.deproject import frame_to_cloud
 from perception.errors import PerceptionError
 from perception.grasp_planner import GraspPlan, observed_scene, plan_grasps
-from perception.scoring import grasp_order
+from perception.scoring import grasp_order, nothing_to_grasp
 from perception.types import GraspCandidate, Instance, PerceptionParams, PointCloud
 
 
@@ -135,7 +135,7 @@ class FrameDetector:
         c_theta = self.cfg.system.perception.c_theta
         ranked = grasp_order(instances, c_theta)
         if not ranked:
-            return None, f"no instance scores >= C_theta={c_theta}", None
+            return None, nothing_to_grasp(instances, c_theta), None
         scene = observed_scene(self.detector, cloud.p_base, found, self.area.min_m, self.area.max_m,
                                self.params.voxel_size_m)
         # labelled with the detector's ids (from 0): renumbered as the instances are

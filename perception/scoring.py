@@ -50,3 +50,15 @@ def grasp_order(instances: Sequence[Instance], c_theta: float) -> list[Instance]
         raise InvalidInput(f"c_theta must be in [0, 1], got {c_theta}")
     chosen = [inst for inst in instances if inst.score >= c_theta]
     return sorted(chosen, key=lambda inst: (-inst.score, inst.instance_id))
+
+
+def nothing_to_grasp(instances: Sequence[Instance], c_theta: float) -> str:
+    """Why Alg. 1 stops when grasp_order is empty, naming the instances the side-cut rule
+    (PerceptionParams.side_cut_voxels) took out, so an operator knows to look at the pick
+    area's sides."""
+    reason = f"no instance scores >= C_theta={c_theta}"
+    cut = sum(inst.cut_by_side for inst in instances)
+    if cut:
+        reason += (f" ({cut} instance(s) reach a side of the pick area and score -1: "
+                   f"side_cut_voxels)")
+    return reason

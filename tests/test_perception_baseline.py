@@ -5,6 +5,7 @@ then given D455-like noise: 2 mm depth noise, 1 mm quantisation, 1 % holes."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -14,7 +15,7 @@ import pytest
 from perception.baseline import BaselineDetector, voxel_downsample
 from perception.deproject import camera_to_base, depth_to_points_cam, frame_to_cloud, veil_pixels
 from perception.errors import EmptyCloud, InvalidInput, PlaneNotFound
-from perception.scoring import grasp_order, height_score, scorenet_ddagger
+from perception.scoring import grasp_order, height_score, nothing_to_grasp, scorenet_ddagger
 from perception.types import Instance, PerceptionParams, PointCloud, TablePlane
 
 PARAMS = PerceptionParams()
@@ -254,6 +255,15 @@ def test_grasp_order_sorts_and_stops_below_c_theta():
     assert grasp_order([_inst(0, 0.49), _inst(1, -1.0)], 0.5) == []  # max(SC) < C_θ: stop
     with pytest.raises(InvalidInput):
         grasp_order([_inst(1, -1.0)], -2.0)
+
+
+def test_the_stop_reason_names_instances_the_side_cut_rule_took_out():
+    plain = [_inst(0, 0.49), _inst(1, -1.0)]
+    assert nothing_to_grasp(plain, 0.5) == "no instance scores >= C_theta=0.5"
+    cut = plain + [dataclasses.replace(_inst(2, -1.0), cut_by_side=True)]
+    assert nothing_to_grasp(cut, 0.5) == ("no instance scores >= C_theta=0.5 (1 instance(s) "
+                                          "reach a side of the pick area and score -1: "
+                                          "side_cut_voxels)")
 
 
 # ---------------------------------------------------------------- baseline detector
