@@ -130,9 +130,8 @@ class PolicyDetector(TablePlaneMemory):
         lap("table")
         proposals = self._proposals(voxels, sem_prob, offset_m, fg, rgb)
         lap("clustering")
-        lo, hi = (np.asarray(a, dtype=float)[:2] for a in (workspace_min_m, workspace_max_m))
-        d = self.params.voxel_size_m
-        at_side = np.any((voxels[:, :2] - lo < d) | (hi - voxels[:, :2] < d), axis=1)
+        at_side = (self._at_sides(voxels, workspace_min_m, workspace_max_m)
+                   if self.params.side_cut_voxels > 0 else None)
         instances = self._scored(pred, proposals, len(voxels), p, idx_crop, voxel_of_point,
                                  at_side)
         self._remember_scene(voxels, voxel_of_point, idx_crop, len(p), instances)
@@ -202,12 +201,18 @@ class PolicyDetector(TablePlaneMemory):
         bg_points = p_crop[~fg[voxel_of_point]]
         return refine_plane(bg_points[::math.ceil(len(bg_points) / REFINE_SAMPLE)], plane, d)
 
+    def _at_sides(self, voxels: np.ndarray, box_min_m, box_max_m) -> np.ndarray:
+        """(V,) bool: voxels within one voxel pitch of a vertical side of the pick area."""
+        lo, hi = (np.asarray(a, dtype=float)[:2] for a in (box_min_m, box_max_m))
+        d = self.params.voxel_size_m
+        return np.any((voxels[:, :2] - lo < d) | (hi - voxels[:, :2] < d), axis=1)
+
     def _scored(self, pred: Any, proposals: list[np.ndarray], n_voxels: int, p: np.ndarray,
                 idx_crop: np.ndarray, voxel_of_point: np.ndarray,
-                at_side: np.ndarray) -> list[Instance]:
+                at_side: np.ndarray | None) -> list[Instance]:
         """S_f from the network, SC by eq. 5 (−1 for a proposal cut by a side of the pick
-        area: `at_side` marks the voxels within one voxel of one), instances best first
-        (ids in that order)."""
+        area: `at_side` marks the voxels at one, None when side_cut_voxels is off),
+        instances best first (ids in that order)."""
         if not proposals:
             return []
         s_f = np.clip(np.asarray(self.net.score_proposals(pred, proposals), dtype=float), 0, 1)
@@ -230,7 +235,8 @@ class PolicyDetector(TablePlaneMemory):
             point_idx = np.sort(idx_crop[order[np.repeat(starts[vox], lengths) + within]])
             pts = p[point_idx]
             h_m = height_score(pts, self._plane, P.height_ref_m)
-            cut = 0 < P.side_cut_voxels <= np.count_nonzero(at_side[vox])
+            cut = bool(at_side is not None
+                       and np.count_nonzero(at_side[vox]) >= P.side_cut_voxels)
             sc = -1.0 if cut else scorenet_ddagger(len(point_idx), float(s_f[k]), h_m,
                                                    P.n_theta, P.alpha)
             scored.append((sc, point_idx, pts.mean(axis=0), float(s_f[k]), h_m, cut))
