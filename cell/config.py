@@ -318,9 +318,11 @@ def _perception_bounds(name: str, kind: type) -> dict:
     """Range of a perception parameter, by its name: eq. 5's α and Alg. 1's C_θ are
     shares; lengths (`_m`: voxel, radii, distances, H_m's reference height) are positive
     (0 divides by zero or loops) and below MAX_PERCEPTION_M; angles are degrees (the veil
-    filter's below 90°, 0 = off)."""
+    filter's below 90°, 0 = off); the floor fill's height may be 0 (off)."""
     if name in ("alpha", "c_theta"):
         return {"ge": 0, "le": 1}
+    if name == "floor_min_height_m":
+        return {"ge": 0, "le": MAX_PERCEPTION_M}
     if name.endswith("_m"):
         return {"gt": 0, "le": MAX_PERCEPTION_M}
     if name == "veil_angle_deg":  # a ray-step angle: 90° would mark every depth step

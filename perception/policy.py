@@ -8,6 +8,7 @@ SSGC-Seg foreground (eq. 1–2) → Geo-Clustering → ScoreNet‡ (eq. 5).
 | "pointgroup"        | PointGroup distance clustering of the foreground, original coords  |
 | "pbnet"             | PBNet binary clustering of the foreground, original coords (paper) |
 | "cdrgp"             | "pointgroup" + splitting of touching objects (perception.contact)  |
+|                     | + container floors the foreground missed (perception.floors)       |
 | "closed_pointgroup" | closed-set PointGroup dual set per class + NMS (Table 1 only)      |
 | "closed_pbnet"      | closed-set PBNet per class in shifted coords (Table 1 only)        |
 
@@ -34,6 +35,7 @@ from perception.clustering import (closed_set_pbnet, closed_set_pointgroup, pbne
 from perception.contact import cdrgp_cluster
 from perception.dataset import AGNOSTIC_CLASSES, class_sizes_m
 from perception.errors import InvalidCheckpoint, InvalidInput, PlaneNotFound, checked_points
+from perception.floors import fill_floors
 from perception.scoring import height_score, scorenet_ddagger
 from perception.ssgc import foreground_mask
 from perception.types import Instance, PerceptionParams, PointCloud, TablePlane
@@ -187,7 +189,10 @@ class PolicyDetector(TablePlaneMemory):
             # part blocks in a row as the boxes net's do.
             labels = cdrgp_cluster(q, offset_m[fg_idx], P, class_sizes_m(), self._plane,
                                    None if rgb is None else rgb[fg_idx])
-        return [fg_idx[members] for members in proposals_of(labels)]
+        proposals = [fg_idx[members] for members in proposals_of(labels)]
+        if self.method == "cdrgp":
+            proposals = fill_floors(v, fg, proposals, self._plane, P.floor_min_height_m)
+        return proposals
 
     def _fit_table(self, p_crop: np.ndarray, voxels: np.ndarray, voxel_of_point: np.ndarray,
                    fg: np.ndarray) -> TablePlane:

@@ -164,6 +164,10 @@ class PerceptionParams:
     # check, because an object that falls or rolls across a side is then left (README,
     # "Instances cut by a side of the pick area": 3 for a real cell).
     side_cut_voxels: int = 0
+    # Background voxels more than this above the table inside an instance's top view (a
+    # container's floor the network missed) join it (perception.floors, method cdrgp);
+    # 0 = off.
+    floor_min_height_m: float = 0.005
     # --- Grasp planning on the observed scene (perception.grasp_planner). Choosing among
     # instances with a feasible grasp: "sc_order" (Alg. 1's SC order) or "combined"
     # (SC × grasp quality); GRASP_SELECTIONS.

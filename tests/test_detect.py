@@ -76,7 +76,10 @@ def test_a_db3_gives_the_frames_the_folder_gives(folder_run, recording, tmp_path
     assert rc == EXIT_OK
     assert [r["frame"] for r in rows] == [1]  # --index I: that frame only
     want = folder_rows[1]
-    assert [i["n_points"] for i in rows[0]["instances"]] == [i["n_points"] for i in want["instances"]]
+    # the .db3 holds depth in 0.1 mm steps: a voxel at a height threshold may flip
+    # (perception.floors), so an instance's size agrees within 2 %
+    np.testing.assert_allclose([i["n_points"] for i in rows[0]["instances"]],
+                               [i["n_points"] for i in want["instances"]], rtol=0.02)
     assert rows[0]["grasp"]["instance"] == want["grasp"]["instance"]
     np.testing.assert_allclose(rows[0]["grasp"]["tcp_m"], want["grasp"]["tcp_m"], atol=2e-3)
 
