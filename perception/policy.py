@@ -154,14 +154,16 @@ class PolicyDetector(TablePlaneMemory):
     def _voxel_colours(self, cloud: PointCloud, n_points: int, idx_crop: np.ndarray,
                        voxel_of_point: np.ndarray) -> np.ndarray | None:
         """Mean colour of each voxel, when the cloud has colours and the colour cue is on
-        (`contact_colour_tol` > 0, method `cdrgp`)."""
-        if cloud.rgb is None or self.method != "cdrgp" or self.params.contact_colour_tol <= 0:
+        (`contact_colour_tol` > 0, method `cdrgp`). Malformed colours are refused either way."""
+        if cloud.rgb is None:
             return None
-        rgb = np.asarray(cloud.rgb, dtype=float)
+        rgb = np.asarray(cloud.rgb)
         if rgb.shape != (n_points, 3):
             raise InvalidInput(f"cloud.rgb must be ({n_points}, 3) like its points, "
                                f"got {rgb.shape}")
-        return group_means(voxel_of_point, rgb[idx_crop])
+        if self.method != "cdrgp" or self.params.contact_colour_tol <= 0:
+            return None
+        return group_means(voxel_of_point, rgb[idx_crop].astype(float))
 
     def _proposals(self, v: np.ndarray, sem_prob: np.ndarray, offset_m: np.ndarray,
                    fg: np.ndarray, rgb: np.ndarray | None = None) -> list[np.ndarray]:

@@ -153,9 +153,11 @@ class PerceptionParams:
     contact_occluder_reach_m: float = 0.035  # an object across a support comes this near its strips
     contact_floor_inside: float = 0.9  # share of a container's floor inside its wall's top view
     # Colour (chromaticity, r, g, b shares of their sum) as a cue between touching
-    # objects: patches are cut and parts kept apart where it changes by this; 0 = unused
-    # (objects printed in several colours would be cut along their print).
-    contact_colour_tol: float = 0.05
+    # objects: patches are cut and parts kept apart where it changes by this (0.05 for
+    # plain objects of different colours). 0 (the default): unused, because printed
+    # objects are cut along their print and one-colour bins gain nothing (README,
+    # "Realistic twins": it costs AP50 in 11 of 12 realistic rows and on real frames).
+    contact_colour_tol: float = 0.0
     contact_min_part_points: int = 15  # smaller parts join their neighbour after the merge
     # An instance with at least this many voxels within one voxel of a side of the pick
     # area's box is cut by it: partly outside, so its centre and grasp are those of a part,

@@ -1,4 +1,5 @@
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -14,3 +15,9 @@ def config_copy(tmp_path: Path) -> Path:
     shutil.copytree(CONFIGS, dst)
     shutil.copytree(REPO / "models", tmp_path / "models")  # the systems' network weights
     return dst
+
+
+def with_perception(cfg, **changes):
+    """A loaded system config with some `perception:` parameters changed."""
+    return replace(cfg, system=cfg.system.model_copy(update={
+        "perception": cfg.system.perception.model_copy(update=changes)}))

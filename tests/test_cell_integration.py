@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from cell.config import load_system
 from cell.runner import RunOptions, run_cell
 from cell.wiring import build_devices
 from hal.base import ArmState
-from tests.conftest import CONFIGS, REPO
+from tests.conftest import CONFIGS, REPO, with_perception
 
 pytestmark = pytest.mark.integration
 SYSTEMS = ["system1.yaml", "system2.yaml"]
@@ -103,7 +104,6 @@ def test_the_held_object_is_let_go_just_above_the_bins_rim(rim_z_m, tmp_path):
     """place.rim_z_m: carried to place.xyz, then straight down until the object's lowest
     seen point is 3 cm above the rim, the jaws open, straight back up before anything
     moves sideways (cell.place). Without it the jaws open at place.xyz."""
-    from dataclasses import replace
 
     from cell.place import RIM_CLEARANCE_M
 
@@ -152,8 +152,10 @@ def test_what_may_hang_unseen_in_the_jaws_is_carried_at_the_lift_height(tmp_path
     """System I scenario 5 seed 0 (stacks): the top object of a stack stops short of the
     table, so what it stands on may come along below it; the carry keeps the TCP at the
     lift height until over the bin, then comes straight down (cell.place.carry_over_z).
-    An object seen down to the table goes over the bin in one joint move."""
-    cfg = load_system(CONFIGS / "system1.yaml")
+    An object seen down to the table goes over the bin in one joint move. (With the colour
+    cue on: without it the geometric twin refuses the merged stack of the second cycle as
+    off-centre, and four cycles pick one object; this test is about the carry.)"""
+    cfg = with_perception(load_system(CONFIGS / "system1.yaml"), contact_colour_tol=0.05)
     devices = build_devices(cfg, sim=True, scenario=5, seed=0, speed_factor=math.inf)
     ends, execute, open_jaws = [], devices.arm.execute, devices.gripper.open
 

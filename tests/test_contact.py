@@ -338,18 +338,19 @@ def coloured(p: np.ndarray, truth: np.ndarray, colours, seed: int = 2) -> np.nda
 
 
 def test_colour_tells_coplanar_blocks_apart_without_offsets():
+    on = replace(P, contact_colour_tol=0.05)
     red_blue = coloured(COPLANAR, COPLANAR_TRUTH, [(200, 40, 40), (40, 60, 200)])
-    assert one_segment_per_object(cdrgp_cluster(COPLANAR, None, P, rgb=red_blue), COPLANAR_TRUTH)
+    assert one_segment_per_object(cdrgp_cluster(COPLANAR, None, on, rgb=red_blue), COPLANAR_TRUTH)
     # The same colour twice is no cue; a shaded block is still one object.
     grey = coloured(COPLANAR, COPLANAR_TRUTH, [(120, 120, 120), (120, 120, 120)])
-    assert len(set(cdrgp_cluster(COPLANAR, None, P, rgb=grey))) == 1
+    assert len(set(cdrgp_cluster(COPLANAR, None, on, rgb=grey))) == 1
     one = coloured(SINGLE, np.zeros(len(SINGLE), int), [(30, 160, 60)])
-    assert set(cdrgp_cluster(SINGLE, None, P, rgb=one)) == {0}
-    # Switched off, colour changes nothing.
-    off = replace(P, contact_colour_tol=0.0)
-    assert len(set(cdrgp_cluster(COPLANAR, None, off, rgb=red_blue))) == 1
+    assert set(cdrgp_cluster(SINGLE, None, on, rgb=one)) == {0}
+    # Off (the default), colour changes nothing.
+    assert P.contact_colour_tol == 0.0
+    assert len(set(cdrgp_cluster(COPLANAR, None, P, rgb=red_blue))) == 1
 
 
 def test_bad_colours_raise():
     with pytest.raises(InvalidInput, match="rgb"):
-        cdrgp_cluster(COPLANAR, None, P, rgb=np.zeros((3, 3)))
+        cdrgp_cluster(COPLANAR, None, replace(P, contact_colour_tol=0.05), rgb=np.zeros((3, 3)))

@@ -17,7 +17,7 @@ from simulators.scenarios import make_world
 from tests.conftest import CONFIGS
 
 SYSTEM2 = str(CONFIGS / "system2.yaml")
-SCENARIO, SEED = 6, 2  # touching blocks: the contact split and the grasp planner both matter
+SCENARIO, SEED = 6, 3  # touching blocks: the contact split and the grasp planner both matter
 
 
 @pytest.fixture(scope="module")

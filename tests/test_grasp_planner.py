@@ -518,13 +518,15 @@ def test_planning_a_crowded_scene_takes_tens_of_ms():
 def test_a_stacked_scene_is_cleared_by_planning_on_the_scene(tmp_path):
     """System I, scenario 2 (unseen shapes, stacked), seed 0: the scene-blind grasp
     cleared 1 of 5 objects in 5 attempts ("objects 1, 3 are all between the jaws"); with
-    grasp planning on the observed scene the cell clears more (5 of 5 here)."""
+    grasp planning on the observed scene the cell clears more (5 of 5 here). With the
+    colour cue on, as when this was measured: without it the geometric twin refuses a
+    stack that comes out as one instance (3 of 5; README, Whole cells)."""
     from cell.config import load_system
     from cell.runner import RunOptions, run_cell
     from cell.wiring import build_devices
-    from tests.conftest import CONFIGS
+    from tests.conftest import CONFIGS, with_perception
 
-    cfg = load_system(CONFIGS / "system1.yaml")
+    cfg = with_perception(load_system(CONFIGS / "system1.yaml"), contact_colour_tol=0.05)
     devices = build_devices(cfg, sim=True, scenario=2, seed=0, speed_factor=math.inf)
     report = run_cell(cfg, devices, RunOptions(True, 2, 0, 40, math.inf), tmp_path)
     assert report["end_state"] == "done"

@@ -38,18 +38,20 @@ AINSTEC_MEDIUM = CameraIntrinsics(406, 310, 437.5, 437.5, 202.75, 154.75)  # / 4
 # sha256 of depth, colour and labels of frames rendered before the knob existed
 # ((system, scenario, seed, image) -> first 16 hex digits). Both tables re-pinned when the
 # twin's bin grew to 280 mm (tree a87153c); with the old bin's two constants the old
-# digests came back, so nothing else in these frames changed.
+# digests came back, so nothing else in these frames changed. The AiNSTEC frames differ in
+# their last bits from one CPU kind to another: the second digest is the same tree
+# (c77dc8b, whose CI passed with the first) rendered on an AMD EPYC without AVX-512.
 FRAMES_BEFORE_THE_KNOB = {
-    (2, 2, 3, D455_SMALL): "fa69a5f7a5052ef9",
-    (2, 5, 1, D455_SMALL): "fe97f0c519fd5a67",
-    (1, 2, 3, AINSTEC_SMALL): "db337d7aa81075d9",
-    (1, 5, 1, AINSTEC_SMALL): "06c8233d1991d62e",
+    (2, 2, 3, D455_SMALL): ("fa69a5f7a5052ef9",),
+    (2, 5, 1, D455_SMALL): ("fe97f0c519fd5a67",),
+    (1, 2, 3, AINSTEC_SMALL): ("db337d7aa81075d9", "c673c52c0f03c5a3"),
+    (1, 5, 1, AINSTEC_SMALL): ("06c8233d1991d62e", "e05f2d4d2a1d1298"),
 }
 # The same with every effect but `library` on, rendered before `library` existed.
 ALL_BUT_LIBRARY = Realism(print=True, one_colour=True, table=True, background=True, sensor=True)
 FRAMES_BEFORE_THE_LIBRARY = {
-    (2, 3, 2, D455_SMALL): "ffcd27cc1971afd1",
-    (1, 5, 0, AINSTEC_SMALL): "3cb54eb4506832cd",
+    (2, 3, 2, D455_SMALL): ("ffcd27cc1971afd1",),
+    (1, 5, 0, AINSTEC_SMALL): ("3cb54eb4506832cd", "f8f79c85694d535b"),
 }
 
 
@@ -129,7 +131,8 @@ def test_realism_off_renders_the_frames_of_before(key):
     default = _capture(make_world(scenario, seed), spec, n, seed)
     off = _capture(make_world(scenario, seed, Realism.OFF), spec, n, seed)
     train = _capture(make_world(scenario, seed, Realism.OFF, split="train"), spec, n, seed)
-    assert _digest(*default) == _digest(*off) == _digest(*train) == FRAMES_BEFORE_THE_KNOB[key]
+    assert _digest(*default) == _digest(*off) == _digest(*train)
+    assert _digest(*off) in FRAMES_BEFORE_THE_KNOB[key]
 
 
 @pytest.mark.parametrize("key", list(FRAMES_BEFORE_THE_LIBRARY),
@@ -137,7 +140,7 @@ def test_realism_off_renders_the_frames_of_before(key):
 def test_library_off_renders_the_realism_frames_of_before(key):
     n, scenario, seed, intrinsics = key
     frame = _capture(make_world(scenario, seed, ALL_BUT_LIBRARY), _spec(n, intrinsics), n, seed)
-    assert _digest(*frame) == FRAMES_BEFORE_THE_LIBRARY[key]
+    assert _digest(*frame) in FRAMES_BEFORE_THE_LIBRARY[key]
 
 
 def test_realism_keeps_the_objects_where_they_stand():

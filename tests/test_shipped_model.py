@@ -115,9 +115,10 @@ def test_shipped_policy_cuts_a_cylinder_off_the_arch_it_stands_on():
 
 def test_shipped_policy_tells_two_touching_cubes_apart_by_colour():
     # Two 25 mm cubes side by side are a 50 × 25 × 25 block to geometry and to the
-    # network's offsets (one predicted centre); the twin paints them different hues.
-    assert best_iou_of("block_25x25x25", 6, 200000, which=2) > 0.5
-    assert best_iou_of("block_25x25x25", 6, 200000, {"contact_colour_tol": 0.0}, which=2) <= 0.5
+    # network's offsets (one predicted centre); the old twin paints them different hues,
+    # which the colour cue (off by default) reads.
+    assert best_iou_of("block_25x25x25", 6, 200000, {"contact_colour_tol": 0.05}, which=2) > 0.5
+    assert best_iou_of("block_25x25x25", 6, 200000, which=2) <= 0.5
 
 
 def test_cli_eval_overrides_a_perception_parameter_or_names_the_bad_one():
