@@ -600,7 +600,7 @@ def _is_horizontal_plane(p: np.ndarray, normals: np.ndarray, params: PerceptionP
     return plane_rms(p) <= params.contact_planar_rms_m
 
 
-def _inside_hull(hull: ConvexHull, xy: np.ndarray) -> np.ndarray:
+def inside_hull(hull: ConvexHull, xy: np.ndarray) -> np.ndarray:
     """Whether each point (N, 2) lies inside the 2-D convex hull."""
     return np.all(xy @ hull.equations[:, :2].T + hull.equations[:, 2] <= 1e-9, axis=1)
 
@@ -655,7 +655,7 @@ def split_stacked(p: np.ndarray, normals: np.ndarray, curvature: np.ndarray,
             top_view = ConvexHull(p[top, :2])
         except QhullError:  # what is above is a line in top view: no footprint to judge
             continue
-        if np.mean(~_inside_hull(top_view, p[face, :2])) >= params.contact_support_min_outside:
+        if np.mean(~inside_hull(top_view, p[face, :2])) >= params.contact_support_min_outside:
             best = (h, top)
     return None if best is None else best[1]
 
@@ -708,7 +708,7 @@ def merge_floors(p: np.ndarray, normals: np.ndarray, height_m: np.ndarray,
             wall = height_m[members[w]]
             if (w != f and np.percentile(wall, 5) <= level + params.contact_support_min_rise_m
                     and wall.max() >= height_m[floor].max() + params.contact_support_min_rise_m
-                    and np.mean(_inside_hull(hull, p[floor, :2])) >= params.contact_floor_inside):
+                    and np.mean(inside_hull(hull, p[floor, :2])) >= params.contact_floor_inside):
                 out[floor] = w
                 break
     return np.unique(out, return_inverse=True)[1]
@@ -746,7 +746,7 @@ def merge_occluded(p: np.ndarray, height_m: np.ndarray, segments: np.ndarray,
         return (t in hulls and t not in (a, b)
                 and foot[t] >= level - params.contact_step_m
                 and top[t] >= level + params.contact_support_min_rise_m
-                and _inside_hull(hulls[t], (centre[a] + centre[b])[None] / 2)[0]
+                and inside_hull(hulls[t], (centre[a] + centre[b])[None] / 2)[0]
                 and all(trees[t].query(p[members[k]], k=1)[0].min()
                         <= params.contact_occluder_reach_m for k in (a, b)))
 

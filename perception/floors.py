@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
+from perception.contact import inside_hull
 from perception.types import TablePlane
 
 # A floor lies at least this far below the top of the instance around it (a container's
@@ -37,10 +38,13 @@ def fill_floors(voxels: np.ndarray, fg: np.ndarray, proposals: list[np.ndarray],
     free = np.ones(len(cand), dtype=bool)
     out = []
     for members in proposals:
+        if len(members) < 4:  # a speck encloses nothing
+            out.append(members)
+            continue
         xy = voxels[members, :2]
         near = free & np.all((xy_cand >= xy.min(axis=0)) & (xy_cand <= xy.max(axis=0)), axis=1)
         near &= h_cand <= plane.height_above(voxels[members]).max() - WALL_RISE_M
-        if len(members) < 4 or not np.any(near):
+        if not np.any(near):
             out.append(members)
             continue
         try:
@@ -49,9 +53,7 @@ def fill_floors(voxels: np.ndarray, fg: np.ndarray, proposals: list[np.ndarray],
             out.append(members)
             continue
         near = np.flatnonzero(near)
-        # inside: on the inner side of every edge (equations: outward normal, offset)
-        side = xy_cand[near] @ hull.equations[:, :2].T + hull.equations[:, 2]
-        inside = near[np.all(side <= 1e-9, axis=1)]
+        inside = near[inside_hull(hull, xy_cand[near])]
         free[inside] = False
         out.append(np.concatenate([members, cand[inside]]) if len(inside) else members)
     return out
