@@ -41,6 +41,7 @@ perception:
   height_ref_m: 0.02
   cluster_radius_m: 0.01
   plane_distance_m: 0.004
+  veil_angle_deg: 20  # stereo: drop mixed depths at depth edges (README: Veils)
 motion:
   approach_height_m: 0.10  # pre-grasp height above the object top
   lift_height_m: 0.15

@@ -7,6 +7,9 @@ import numpy as np
 from perception.errors import InvalidInput
 from perception.types import PointCloud
 
+# A true pixel has at least this many 8-neighbours on its own surface (veil_pixels).
+VEIL_MIN_SUPPORT = 3
+
 
 def _check_intrinsics(K: np.ndarray) -> np.ndarray:
     K = np.asarray(K, dtype=float)
@@ -51,35 +54,42 @@ def veil_pixels(depth_m: np.ndarray, K: np.ndarray, min_angle_rad: float,
     and the far side, which stereo cameras return and which join an object to what lies
     behind it (the issue's "streak of mixed-depth pixels under the box's edge").
 
-    A step between two neighbouring pixels (4-neighbourhood) is steep when it lies within
-    `min_angle_rad` of the viewing ray — the depths differ by more than a pixel's
-    footprint at that depth (z / f) over tan(min_angle_rad) — and by more than
-    `min_jump_m` (the floor keeps sensor noise on far, finely sampled surfaces out); the
+    A neighbour (8-neighbourhood) continues a pixel's surface when their depths differ by
+    at most the step of a surface `min_angle_rad` off the viewing ray — a pixel's footprint
+    at that depth (z / f, √2 of it to a diagonal neighbour) over tan(min_angle_rad) — or by
+    at most `min_jump_m` (sensor noise on far, finely sampled surfaces). A pixel that fewer
+    than VEIL_MIN_SUPPORT neighbours continue is on a veil: a mixed pixel hangs between the
+    two sides, continued at most by the pixels of the veil beside it along the edge (two),
+    while a true pixel has at least three on its own surface: five at the last pixel of a
+    straight edge, three at a convex corner. A lone return amid holes goes with it. The
     ray is taken along the optical axis (off it the test is a little laxer, by the ray's
-    obliquity: under 15 % within 30° of the axis). A pixel with steep steps on both sides
-    along a row or a column is on a veil: a mixed pixel hangs between the two sides,
-    while the last true pixel of an edge, or of a corner, has one steep step per axis
-    and stays (the ray-step angle of laser scanners' shadow-point filters, PCL's
-    ShadowPoints). Measured on the D455 twin (seeds 300000–300004, `cdrgp`): marking
-    both pixels of each steep step cost 3.5 AP50 points on the old twins, and marking
-    pixels with any two steep steps (block corners) split blocks; this rule changes no
-    old-twin figure."""
+    obliquity: under 15 % within 30° of the axis).
+
+    It replaced a rule that marked a pixel only with steep steps to both of its row's or
+    its column's neighbours (PCL's ShadowPoints), which needs both neighbours' returns:
+    a stereo camera's veils have holes beside them (edge dropouts, shadows), and on a full
+    D455 twin frame that rule dropped 18 % of the pixels more than 4 mm off their
+    surface, this one 59 %. Measured on the D455 twin, realism `sensor`,
+    scenarios 2, 5, 6, seeds 300000–300009 (`cdrgp`, boxes model, colour cue off): mean
+    AP50 61.3 without a filter, 62.7 with the old rule at 10°, 74.9 with this one at 10°
+    and 81.2 at 20°; taking out exactly the twin's mixed pixels gives 81.1."""
     z = np.asarray(depth_m, dtype=np.float32)
     K = _check_intrinsics(K)
-    # step > (z_a + z_b) / 2 / f / tan θ  ⇔  2 |z_b − z_a| > (z_a + z_b) · k
-    k = np.float32(1.0 / (min(K[0, 0], K[1, 1]) * np.tan(min_angle_rad)))
-    jump2 = np.float32(2.0 * min_jump_m)
-    veil = np.zeros(z.shape, dtype=bool)
-    for axis in (0, 1):
-        za, zb = (z[:-1], z[1:]) if axis == 0 else (z[:, :-1], z[:, 1:])
-        step2 = np.abs(zb - za)
-        step2 *= 2
-        steep = (step2 > (za + zb) * k) & (step2 > jump2) & (za > 0) & (zb > 0)
-        if axis == 0:  # steep on both sides along this axis
-            veil[1:-1] |= steep[:-1] & steep[1:]
-        else:
-            veil[:, 1:-1] |= steep[:, :-1] & steep[:, 1:]
-    return veil
+    # |z_b − z_a| ≤ (z_a + z_b) / 2 · k (· √2 diagonally), or ≤ min_jump_m; a pair is
+    # tested once and counts for both of its pixels.
+    k = np.float32(0.5 / (min(K[0, 0], K[1, 1]) * np.tan(min_angle_rad)))
+    floor = np.float32(min_jump_m)
+    h, w = z.shape
+    support = np.zeros(z.shape, dtype=np.uint8)
+    for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):  # pixel a and its neighbour b = a + (dv, du)
+        at_a = (slice(0, h - dv), slice(max(0, -du), w - max(0, du)))
+        at_b = (slice(dv, h), slice(max(0, du), w - max(0, -du)))
+        a, b = z[at_a], z[at_b]
+        kk = k * np.float32(np.sqrt(2.0)) if dv and du else k
+        ok = (np.abs(b - a) <= np.maximum((a + b) * kk, floor)) & (a > 0) & (b > 0)
+        support[at_a] += ok
+        support[at_b] += ok
+    return (z > 0) & (support < VEIL_MIN_SUPPORT)
 
 
 def drop_veils(depth_m: np.ndarray, K: np.ndarray, veil_angle_deg: float,

@@ -83,9 +83,10 @@ class PerceptionParams:
     cluster_radius_m: float = 0.01  # baseline Euclidean clustering radius
     plane_distance_m: float = 0.004  # baseline table-plane inlier distance
     # Veil pixels (perception.deproject.veil_pixels: mixed depths at depth edges, as stereo
-    # cameras return) carry no point: steps to both neighbours along a row or a column
-    # within veil_angle_deg of the viewing ray and over veil_min_jump_m. 0: keep every
-    # pixel (the default; README, "Veils": 10 for a stereo camera).
+    # cameras return) carry no point: pixels that fewer than three of their 8 neighbours
+    # continue (a depth step at most a surface veil_angle_deg off the viewing ray makes,
+    # or at most veil_min_jump_m). 0: keep every pixel (the default; README, "Veils":
+    # System II, the D455, sets 20).
     veil_angle_deg: float = 0.0
     veil_min_jump_m: float = 0.005
     # --- Geo-Clustering on 0.005 m voxel clouds (perception.clustering); the points are

@@ -201,7 +201,12 @@ def test_veil_pixels_mark_mixed_depths_at_an_edge_and_nothing_on_smooth_surfaces
     assert not veil_pixels(slope, K_D455, np.radians(10), 0.005).any()
     noisy = 0.8 + 0.001 * np.random.default_rng(0).standard_normal((40, 120)).astype(np.float32)
     assert veil_pixels(noisy, K_D455, np.radians(10), 0.005).mean() < 0.005
-    # a pixel without a return is never on a veil, nor its neighbour through it
+    # holes beside a veil (a stereo camera's edge dropouts) leave it marked: the far
+    # side's last column without returns, the mixed pixels are still found, nothing else
+    holed = depth.copy()
+    holed[:, 57] = 0.0
+    assert np.array_equal(veil_pixels(holed, K_D455, np.radians(10), 0.005), mixed)
+    # a pixel without a return is never on a veil, nor its neighbours through it
     depth[:, 58:60] = 0.0
     assert not veil_pixels(depth, K_D455, np.radians(10), 0.005).any()
 

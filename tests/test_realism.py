@@ -307,24 +307,26 @@ def test_d455_mixed_pixels_lie_between_foreground_and_background():
 
 
 def test_the_cells_veil_filter_drops_most_d455_mixed_pixels_and_little_else():
-    """perception.deproject.veil_pixels at 10° (the README's setting for stereo cameras) on
-    the D455 twin's touching blocks: most mixed pixels more than 4 mm off their ray's
-    surface are dropped, and almost none of the true pixels."""
+    """perception.deproject.veil_pixels as System II sets it (20°) on a full D455 twin frame
+    of touching blocks (noise, edge dropouts, shadows and speckle on): most pixels more than
+    4 mm off their ray's surface are dropped, and almost none of those within 2 mm of it.
+    Holes beside the veils are the rule: the rule before this one (steep steps to both row or
+    column neighbours) needed both neighbours' returns and dropped 18 % of them."""
+    from cell.evaluate import perception_params
     from perception.deproject import veil_pixels
-    from perception.types import PerceptionParams
 
-    P = dataclasses.replace(PerceptionParams(), veil_angle_deg=10.0)
-    spec = _spec(2, _system(2)[0].intrinsics, noise_free=True, speckle_density=0.0,
-                 stereo_baseline_m=0.0)  # full size: the filter's angle is per pixel
-    clean, _ = _capture(make_world(6, 1), dataclasses.replace(
-        spec, artefacts=dataclasses.replace(spec.artefacts, flying_prob=0.0)), 2)
-    frame, _ = _capture(make_world(6, 1, Realism(sensor=True)), spec, 2)
-    K = spec.intrinsics.K
-    mixed = np.abs(frame.depth_m - clean.depth_m) > 0.004
-    veil = veil_pixels(frame.depth_m, K, np.radians(P.veil_angle_deg), P.veil_min_jump_m)
-    assert mixed.sum() > 200 and veil[mixed].mean() > 0.6
-    true = (frame.depth_m > 0) & (np.abs(frame.depth_m - clean.depth_m) < 1e-4)
-    assert P.veil_angle_deg > 0 and veil[true].mean() < 0.01
+    P = perception_params(load_system(CONFIGS / "system2.yaml"))
+    spec = _spec(2, _system(2)[0].intrinsics)  # full size: the filter's angle is per pixel
+    clean_spec = _spec(2, spec.intrinsics, noise_free=True, flying_prob=0.0, speckle_density=0.0,
+                       stereo_baseline_m=0.0)
+    clean, _ = _capture(make_world(6, 2), clean_spec, 2)
+    frame, _ = _capture(make_world(6, 2, Realism(sensor=True)), spec, 2)
+    z = frame.depth_m
+    off = np.abs(z - clean.depth_m)
+    veil = veil_pixels(z, spec.intrinsics.K, np.radians(P.veil_angle_deg), P.veil_min_jump_m)
+    mixed, true = (z > 0) & (off > 0.004), (z > 0) & (off < 0.002)
+    assert P.veil_angle_deg == 20 and mixed.sum() > 1000
+    assert veil[mixed].mean() > 0.5 and veil[true].mean() < 0.003
 
 
 def test_occlusion_band_is_as_wide_as_the_disparity_jump():
