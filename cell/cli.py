@@ -10,14 +10,14 @@ import sys
 from pathlib import Path
 
 from cell import progress
-from cell.config import METHODS
+from cell.config import METHODS, ConfigError
 from cell.fanout import FanoutError, add_args as _fanout_args
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG, EXIT_REFUSED = 0, 1, 2, 3
 
 
 def _load(path: str):
-    from cell.config import ConfigError, load_system
+    from cell.config import load_system
 
     try:
         return load_system(path), None
@@ -796,6 +796,12 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except FanoutError as exc:
         print(f"cell: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except ConfigError as exc:  # a file read after the start (a sweep's worker) went bad
+        print(f"cell: a configuration read during the run is invalid "
+              f"({len(exc.problems)} problem(s))", file=sys.stderr)
+        for problem in exc.problems:
+            print(f"  {problem}", file=sys.stderr)
         return EXIT_CONFIG
     except Exception as exc:  # last resort: an operator gets one clear line, the log the trace
         logging.getLogger("cell").exception("internal error")

@@ -440,6 +440,10 @@ class ConfigError(Exception):
         super().__init__("\n".join(str(p) for p in problems))
         self.problems = problems
 
+    def __reduce__(self):
+        # Rebuilt from its problems, not its message, when it crosses a process pool.
+        return ConfigError, (self.problems,)
+
 
 @dataclass(frozen=True)
 class SystemConfig:

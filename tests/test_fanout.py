@@ -135,3 +135,28 @@ def test_ray_missing_or_out_of_reach_is_a_clear_error():
     rc, out, err = _cli(*SEGMENTATION, "--ray", f"127.0.0.1:{port}")
     assert rc == EXIT_CONFIG and "no Ray cluster reachable" in err and "Traceback" not in err
     assert out == ""
+
+
+def test_a_config_error_in_a_worker_keeps_its_problems_and_is_a_config_error():
+    """A system file that goes bad after the start reaches the sweep's workers: their
+    ConfigError crosses the process pool whole (its problems, not the message split into
+    characters) and `cell` says so in a few lines, exit 2, no traceback."""
+    from cell.config import ConfigError, load_system
+
+    missing = REPO / "configs" / "no-such-system.yaml"
+    with pytest.raises(ConfigError) as err:
+        list(map_ordered(load_system, [missing, missing], workers=2))
+    assert len(err.value.problems) == 1 and "found no such file" in str(err.value)
+    doomed = REPO / "configs" / f"gone-during-run-{os.getpid()}.yaml"
+    doomed.write_text(SYSTEM2.read_text())
+    # The parent reads the file, then it is removed: only the workers find it gone.
+    prelude = ("import os, cell.config as c; load = c.load_system; "
+               f"c.load_system = lambda p, *a, **k: (load(p, *a, **k), os.remove({str(doomed)!r}))[0]; ")
+    try:
+        rc, out, err_text = _cli("eval", "grasping", "--config", str(doomed), "--scenario", "1",
+                                 "--episodes", "2", "--workers", "2", prelude=prelude)
+    finally:
+        doomed.unlink(missing_ok=True)
+    assert rc == EXIT_CONFIG, err_text
+    assert "a configuration read during the run is invalid (1 problem(s))" in err_text
+    assert "found no such file" in err_text and "Traceback" not in err_text
