@@ -48,10 +48,10 @@ def _scenario_seed(args, cfg) -> tuple[int, int]:
             args.seed if args.seed is not None else sim.seed)
 
 
-def _print_problems(header: str, err) -> None:
-    print(f"{header} ({len(err.problems)} problem(s))")
+def _print_problems(header: str, err, file=None) -> None:
+    print(f"{header} ({len(err.problems)} problem(s))", file=file)
     for p in err.problems:
-        print(f"  {p}")
+        print(f"  {p}", file=file)
 
 
 def cmd_validate(args) -> int:
@@ -798,10 +798,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cell: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except ConfigError as exc:  # a file read after the start (a sweep's worker) went bad
-        print(f"cell: a configuration read during the run is invalid "
-              f"({len(exc.problems)} problem(s))", file=sys.stderr)
-        for problem in exc.problems:
-            print(f"  {problem}", file=sys.stderr)
+        _print_problems("cell: a configuration read during the run is invalid", exc, sys.stderr)
         return EXIT_CONFIG
     except Exception as exc:  # last resort: an operator gets one clear line, the log the trace
         logging.getLogger("cell").exception("internal error")
